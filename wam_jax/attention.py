@@ -1,0 +1,134 @@
+"""The directed group mask (DESIGN §4) and the two kernels derived from it.
+
+The mask is defined once, between token groups. A layout is the ordered list of groups in a
+sequence; both kernels are derived from (query layout, key layout):
+
+* `dense`: one attention call with the token-level boolean mask.
+* `groups`: one unmasked call per run of query groups that share a key set, over the
+  concatenation of the allowed key runs (A/R/C over the first 288 keys, Delta over 384,
+  F over all video keys, Act over 384 video keys plus its own). No mask means the fast
+  cuDNN path and no FLOPs spent on masked blocks.
+
+Letters: B batch, L query tokens, S key tokens, H heads, K head dim.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+
+ANCHOR, RECENT, CURRENT, DELTA, FUTURE, ACTION = "A", "R", "C", "Delta", "F", "Act"
+OBSERVED = (ANCHOR, RECENT, CURRENT)
+
+# Row (query group) may attend to these key groups.
+ALLOWED: dict[str, frozenset[str]] = {
+    ANCHOR: frozenset(OBSERVED),
+    RECENT: frozenset(OBSERVED),
+    CURRENT: frozenset(OBSERVED),
+    DELTA: frozenset(OBSERVED + (DELTA,)),
+    FUTURE: frozenset(OBSERVED + (DELTA, FUTURE)),
+    ACTION: frozenset(OBSERVED + (DELTA, ACTION)),
+}
+
+Layout = tuple[tuple[str, int], ...]  # ((group, n_tokens), ...) in sequence order
+
+
+def spans(layout: Layout) -> dict[str, tuple[int, int]]:
+  out, start = {}, 0
+  for name, n in layout:
+    if name in out:
+      raise ValueError(f"group {name!r} appears twice in layout {layout}")
+    out[name] = (start, start + n)
+    start += n
+  return out
+
+
+def length(layout: Layout) -> int:
+  return sum(n for _, n in layout)
+
+
+@functools.lru_cache(maxsize=None)
+def dense_mask(q_layout: Layout, k_layout: Layout) -> np.ndarray:
+  """Token-level [Lq, Lk] boolean mask expanded from the group table."""
+  q_spans, k_spans = spans(q_layout), spans(k_layout)
+  mask = np.zeros((length(q_layout), length(k_layout)), bool)
+  for qg, (q0, q1) in q_spans.items():
+    for kg, (k0, k1) in k_spans.items():
+      mask[q0:q1, k0:k1] = kg in ALLOWED[qg]
+  return mask
+
+
+@functools.lru_cache(maxsize=None)
+def group_plan(q_layout: Layout, k_layout: Layout):
+  """[((q0, q1), ((k0, k1), ...)), ...]: query runs sharing a key set, and its key runs."""
+  k_spans = spans(k_layout)
+  plan: list[tuple[tuple[int, int], tuple[tuple[int, int], ...]]] = []
+  start = 0
+  for name, n in q_layout:
+    runs: list[tuple[int, int]] = []
+    for kg, _ in k_layout:
+      if kg in ALLOWED[name]:
+        k0, k1 = k_spans[kg]
+        if runs and runs[-1][1] == k0:
+          runs[-1] = (runs[-1][0], k1)
+        else:
+          runs.append((k0, k1))
+    if not runs:
+      raise ValueError(f"query group {name!r} may attend to no key group of {k_layout}")
+    key = tuple(runs)
+    if plan and plan[-1][1] == key and plan[-1][0][1] == start:
+      plan[-1] = ((plan[-1][0][0], start + n), key)
+    else:
+      plan.append(((start, start + n), key))
+    start += n
+  return tuple(plan)
+
+
+def sdpa(q_BLHK, k_BSHK, v_BSHK, mask=None, implementation: str | None = None):
+  return jax.nn.dot_product_attention(q_BLHK, k_BSHK, v_BSHK, mask=mask,
+                                      implementation=implementation)
+
+
+def _take(x_BSHK: jax.Array, runs: Sequence[tuple[int, int]]) -> jax.Array:
+  parts = [x_BSHK[:, a:b] for a, b in runs]
+  return parts[0] if len(parts) == 1 else jnp.concatenate(parts, axis=1)
+
+
+def directed_attention(q_BLHK: jax.Array, k_BSHK: jax.Array, v_BSHK: jax.Array,
+                       q_layout: Layout, k_layout: Layout, kernel: str = "groups",
+                       implementation: str | None = None) -> jax.Array:
+  """Self-attention of the joint sequence under the directed group mask."""
+  if q_BLHK.shape[1] != length(q_layout) or k_BSHK.shape[1] != length(k_layout):
+    raise ValueError(f"q/k lengths {q_BLHK.shape[1]}/{k_BSHK.shape[1]} do not match layouts "
+                     f"{q_layout} / {k_layout}")
+  if kernel == "dense":
+    mask = jnp.asarray(dense_mask(q_layout, k_layout))[None, None]
+    return sdpa(q_BLHK, k_BSHK, v_BSHK, mask=mask, implementation=implementation)
+  if kernel != "groups":
+    raise ValueError(f"unknown attention kernel {kernel!r} (expected 'groups' or 'dense')")
+  outs = [sdpa(q_BLHK[:, q0:q1], _take(k_BSHK, runs), _take(v_BSHK, runs),
+               implementation=implementation)
+          for (q0, q1), runs in group_plan(q_layout, k_layout)]
+  return outs[0] if len(outs) == 1 else jnp.concatenate(outs, axis=1)
+
+
+def cross_attention(q_BLHK, k_BSHK, v_BSHK, key_mask_BS, implementation: str | None = None):
+  """Attention to a padded context; `key_mask_BS` marks real context tokens."""
+  mask = key_mask_BS[:, None, None, :]
+  return sdpa(q_BLHK, k_BSHK, v_BSHK, mask=mask, implementation=implementation)
+
+
+def training_layout(tokens_per_frame: int, num_future: int, horizon: int) -> Layout:
+  """Joint training sequence: video stream A R C Delta F, then the action stream."""
+  p = tokens_per_frame
+  return ((ANCHOR, p), (RECENT, p), (CURRENT, p), (DELTA, p), (FUTURE, num_future * p),
+          (ACTION, horizon))
+
+
+def prefill_layout(tokens_per_frame: int) -> Layout:
+  p = tokens_per_frame
+  return ((ANCHOR, p), (RECENT, p), (CURRENT, p), (DELTA, p))

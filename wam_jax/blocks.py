@@ -1,0 +1,160 @@
+"""The Wan block recipe, and the coupled MoT block built from two of them.
+
+Each expert block: 6-way adaLN (per segment, fp32) -> self-attention with qk RMSNorm over
+the full width and 3D RoPE -> gated residual -> affine LayerNorm -> ungated cross-attention
+-> adaLN -> GELU-tanh FFN -> gated residual. In the MoT block both experts compute their
+own q/k/v, one directed attention runs over the concatenation (concatenate-attend-split),
+and each expert continues with its own o-projection, cross-attention and FFN.
+
+Letters: B batch, L tokens, S segments (frames or tokens sharing a sigma), C context tokens,
+D width, H heads, K head dim, F FFN width.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from wam_jax import attention, axes, layers, rope
+from wam_jax.configs import ModelConfig
+
+ACT = (axes.BATCH, axes.SEQ, axes.EMBED)
+HEADS = (axes.BATCH, axes.SEQ, axes.HEADS, axes.HEAD_DIM)
+
+
+class Attention(nnx.Module):
+  """q/k/v/o projections with full-width qk RMSNorm (Wan's `self_attn` / `cross_attn`)."""
+
+  def __init__(self, dim: int, inner: int, head_dim: int, eps: float, *, rngs: nnx.Rngs,
+               dtype: str):
+    names = (axes.EMBED, axes.HEADS)
+    self.q = layers.Linear(dim, inner, names, rngs=rngs, dtype=dtype)
+    self.k = layers.Linear(dim, inner, names, rngs=rngs, dtype=dtype)
+    self.v = layers.Linear(dim, inner, names, rngs=rngs, dtype=dtype)
+    self.o = layers.Linear(inner, dim, (axes.HEADS, axes.EMBED), rngs=rngs, dtype=dtype)
+    self.norm_q = layers.RMSNorm(inner, eps, rngs=rngs, name=axes.HEADS)
+    self.norm_k = layers.RMSNorm(inner, eps, rngs=rngs, name=axes.HEADS)
+    self.head_dim = head_dim
+
+  def _heads(self, x_BLI: jax.Array) -> jax.Array:
+    b, l, _ = x_BLI.shape
+    return axes.constrain(x_BLI.reshape(b, l, -1, self.head_dim), HEADS)
+
+  def query(self, x_BLD: jax.Array) -> jax.Array:
+    return self._heads(self.norm_q(self.q(x_BLD)))
+
+  def key_value(self, x_BLD: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return self._heads(self.norm_k(self.k(x_BLD))), self._heads(self.v(x_BLD))
+
+  def out(self, o_BLHK: jax.Array) -> jax.Array:
+    b, l = o_BLHK.shape[:2]
+    return self.o(o_BLHK.reshape(b, l, -1))
+
+
+class DiTBlock(nnx.Module):
+  """One expert's half of a MoT block (Wan's `WanAttentionBlock` at width `dim`)."""
+
+  def __init__(self, dim: int, ffn_dim: int, attn_dim: int, head_dim: int, eps: float, *,
+               rngs: nnx.Rngs, dtype: str):
+    self.modulation = layers.param(rngs, layers.modulation_init(dim), (6, dim),
+                                   (None, axes.EMBED))
+    self.self_attn = Attention(dim, attn_dim, head_dim, eps, rngs=rngs, dtype=dtype)
+    self.norm3 = layers.LayerNorm(dim, eps, rngs=rngs)
+    self.cross_attn = Attention(dim, dim, head_dim, eps, rngs=rngs, dtype=dtype)
+    self.ffn = layers.MLP(dim, ffn_dim, dim, (axes.EMBED, axes.MLP, axes.EMBED), rngs=rngs,
+                          dtype=dtype)
+    self.eps = eps
+
+  def mod(self, e0_BS6D: jax.Array) -> tuple[jax.Array, ...]:
+    """shift1, scale1, gate1, shift2, scale2, gate2, each [B, S, D], fp32."""
+    table = self.modulation[...][None, None] + e0_BS6D.astype(jnp.float32)
+    return tuple(table[:, :, i] for i in range(6))
+
+  def qkv(self, x_BLD, mod, cos, sin):
+    """Self-attention q, k, v [B, L, H, K]; q and k normed then rotated."""
+    h = layers.adaln(x_BLD, mod[0], mod[1], self.eps)
+    q = rope.apply(self.self_attn.query(h), cos, sin)
+    k, v = self.self_attn.key_value(h)
+    return q, rope.apply(k, cos, sin), v
+
+  def context_kv(self, ctx_BCD: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return self.cross_attn.key_value(ctx_BCD)
+
+  def finish(self, x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_mask, implementation=None):
+    """Everything after the self-attention core: o-proj, cross-attention, FFN."""
+    x = x_BLD + layers.gate(self.self_attn.out(o_BLHK), mod[2])
+    q = self.cross_attn.query(self.norm3(x))
+    c = attention.cross_attention(q, ctx_k, ctx_v, ctx_mask, implementation)
+    x = x + self.cross_attn.out(c).astype(jnp.float32)
+    h = self.ffn.fc1(layers.adaln(x, mod[3], mod[4], self.eps))
+    h = axes.constrain(layers.gelu_tanh(h), (axes.BATCH, axes.SEQ, axes.MLP))
+    x = x + layers.gate(self.ffn.fc2(h), mod[5])
+    return axes.constrain(x, ACT)
+
+
+class MoTBlock(nnx.Module):
+  """A coupled block: the video expert's and the action expert's halves, no shared params."""
+
+  def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+    self.video = DiTBlock(cfg.video_dim, cfg.video_ffn_dim, cfg.attn_dim, cfg.head_dim,
+                          cfg.eps, rngs=rngs, dtype=cfg.dtype)
+    self.action = DiTBlock(cfg.action_dim, cfg.action_ffn_dim, cfg.attn_dim, cfg.head_dim,
+                           cfg.eps, rngs=rngs, dtype=cfg.dtype)
+
+
+@dataclasses.dataclass(frozen=True)
+class Stream:
+  """Per-call, layer-invariant inputs of one expert's stream inside the block stack."""
+
+  e0: jax.Array        # [B, S, 6, D] time projection per sigma segment
+  cos: jax.Array       # [L, K/2] RoPE tables
+  sin: jax.Array
+  ctx: jax.Array       # [B, C, D] embedded cross-attention context
+  ctx_mask: jax.Array  # [B, C] real context tokens
+
+
+jax.tree_util.register_dataclass(Stream, data_fields=["e0", "cos", "sin", "ctx", "ctx_mask"],
+                                 meta_fields=[])
+
+
+def mot_block(block: MoTBlock, x_v, x_a, video: Stream, action: Stream, layout: attention.Layout,
+              cfg: ModelConfig):
+  """Concatenate-attend-split over [video; action] under the directed mask."""
+  mod_v, mod_a = block.video.mod(video.e0), block.action.mod(action.e0)
+  qv, kv, vv = block.video.qkv(x_v, mod_v, video.cos, video.sin)
+  qa, ka, va = block.action.qkv(x_a, mod_a, action.cos, action.sin)
+  o = attention.directed_attention(
+      jnp.concatenate([qv, qa], 1), jnp.concatenate([kv, ka], 1), jnp.concatenate([vv, va], 1),
+      layout, layout, cfg.attention_kernel, cfg.attention_impl)
+  lv = x_v.shape[1]
+  ck, cv = block.video.context_kv(video.ctx)
+  x_v = block.video.finish(x_v, o[:, :lv], mod_v, ck, cv, video.ctx_mask, cfg.attention_impl)
+  ck, cv = block.action.context_kv(action.ctx)
+  x_a = block.action.finish(x_a, o[:, lv:], mod_a, ck, cv, action.ctx_mask, cfg.attention_impl)
+  return x_v, x_a
+
+
+def video_block(block: DiTBlock, x_v, video: Stream, layout: attention.Layout, cfg: ModelConfig):
+  """The video expert alone (prefill over A/R/C/Delta); also returns the rotated K/V to cache."""
+  mod = block.mod(video.e0)
+  q, k, v = block.qkv(x_v, mod, video.cos, video.sin)
+  o = attention.directed_attention(q, k, v, layout, layout, cfg.attention_kernel,
+                                   cfg.attention_impl)
+  ck, cv = block.context_kv(video.ctx)
+  return block.finish(x_v, o, mod, ck, cv, video.ctx_mask, cfg.attention_impl), (k, v), (ck, cv)
+
+
+def action_block(block: DiTBlock, x_a, action: Stream, cache_kv, ctx_kv, cfg: ModelConfig):
+  """The action expert alone against cached video K/V (one step of the action loop)."""
+  mod = block.mod(action.e0)
+  q, k, v = block.qkv(x_a, mod, action.cos, action.sin)
+  keys = jnp.concatenate([cache_kv[0].astype(k.dtype), k], 1)
+  values = jnp.concatenate([cache_kv[1].astype(v.dtype), v], 1)
+  q_layout = ((attention.ACTION, x_a.shape[1]),)
+  k_layout = attention.prefill_layout(cfg.tokens_per_frame) + q_layout
+  o = attention.directed_attention(q, keys, values, q_layout, k_layout, cfg.attention_kernel,
+                                   cfg.attention_impl)
+  return block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_mask, cfg.attention_impl)

@@ -1,0 +1,201 @@
+"""Frozen model configs and named presets.
+
+`get("wam-5b")` is the paper's model (DESIGN §5); `get("tiny")` keeps every structural
+choice (two experts, directed MoT mask, Causal Imprint, 4D student, taps, padding) at widths
+that train on a CPU in seconds. Derived sizes are properties so that a preset states only
+its free choices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+AttentionKernel = Literal["groups", "dense"]
+RematPolicy = Literal["none", "full", "dots", "dots_no_batch"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+  """All sizes of the two-expert World Action Model.
+
+  The video expert is Wan2.2-TI2V-5B exactly; the action expert follows the same block
+  recipe at its own width, with self-attention projected to the video expert's heads so the
+  two share one joint attention.
+  """
+
+  name: str = "wam-5b"
+  # Video expert (Wan2.2-TI2V-5B).
+  video_dim: int = 3072
+  video_ffn_dim: int = 14336
+  num_heads: int = 24
+  head_dim: int = 128
+  num_layers: int = 30
+  freq_dim: int = 256
+  text_dim: int = 4096
+  latent_channels: int = 48
+  patch: int = 2  # spatial 2x2 patchify; temporal patch is 1
+  eps: float = 1e-6
+  rope_theta: float = 10000.0
+  # Action expert (ActionDiT).
+  action_dim: int = 1024
+  action_ffn_dim: int = 4096
+  action_horizon: int = 32
+  canonical_dim: int = 80
+  # Conditioning contexts. The VLM is RynnBrain1.1-2B (Qwen3-VL-2B family, hidden 2048).
+  t5_len: int = 512
+  vlm_len: int = 640
+  vlm_dim: int = 2048
+  context_multiple: int = 64  # cuDNN rejects lengths such as 513: pad, mask the pad
+  # Observation canvas and the training window (DESIGN §3).
+  canvas_height: int = 256
+  canvas_width: int = 384
+  vae_stride: int = 16
+  num_future: int = 8
+  future_stride: int = 4
+  # Causal Imprint and the 4D student (1-based block counts, DESIGN §5).
+  align_source_block: int = 8
+  align_target_block: int = 20
+  student_block: int = 15
+  descriptor_dim: int = 1430
+  student_dim: int = 1024
+  student_heads: int = 8
+  student_ffn_dim: int = 4096
+  student_queries: int = 16
+  student_layers: int = 2
+  # Numerics and execution.
+  dtype: str = "bfloat16"  # matmul / attention compute dtype
+  param_dtype: str = "float32"
+  attention_kernel: AttentionKernel = "groups"
+  attention_impl: str | None = None  # None (XLA picks), "xla" or "cudnn"
+  remat: RematPolicy = "full"
+
+  def __post_init__(self):
+    if self.video_dim % self.head_dim or self.action_dim % self.head_dim:
+      raise ValueError(f"{self.name}: widths must be multiples of head_dim={self.head_dim}")
+    if self.latent_height % self.patch or self.latent_width % self.patch:
+      raise ValueError(f"{self.name}: latent grid {self.latent_height}x{self.latent_width} "
+                       f"is not divisible by patch {self.patch}")
+    for field in ("align_source_block", "align_target_block", "student_block"):
+      if not 1 <= getattr(self, field) <= self.num_layers:
+        raise ValueError(f"{self.name}: {field}={getattr(self, field)} outside 1..{self.num_layers}")
+
+  # ---- derived sizes -------------------------------------------------------------------
+  @property
+  def attn_dim(self) -> int:
+    """Width of the joint self-attention (both experts project into it)."""
+    return self.num_heads * self.head_dim
+
+  @property
+  def latent_height(self) -> int:
+    return self.canvas_height // self.vae_stride
+
+  @property
+  def latent_width(self) -> int:
+    return self.canvas_width // self.vae_stride
+
+  @property
+  def grid(self) -> tuple[int, int]:
+    """Token grid of one latent frame after the 2x2 patchify."""
+    return self.latent_height // self.patch, self.latent_width // self.patch
+
+  @property
+  def tokens_per_frame(self) -> int:
+    return self.grid[0] * self.grid[1]
+
+  @property
+  def patch_dim(self) -> int:
+    return self.patch * self.patch * self.latent_channels
+
+  @property
+  def num_video_frames(self) -> int:
+    """A, R, C, Delta and the future slices, each one latent frame of tokens."""
+    return 4 + self.num_future
+
+  @property
+  def video_ctx_len(self) -> int:
+    """T5 tokens plus one proprio token, padded to the context multiple."""
+    return _round_up(self.t5_len + 1, self.context_multiple)
+
+  @property
+  def action_ctx_len(self) -> int:
+    """VLM tokens plus one proprio token, padded to the context multiple."""
+    return _round_up(self.vlm_len + 1, self.context_multiple)
+
+  @property
+  def action_cross_heads(self) -> int:
+    return self.action_dim // self.head_dim
+
+  @property
+  def video_cross_heads(self) -> int:
+    return self.video_dim // self.head_dim
+
+  @property
+  def delta_out_dim(self) -> int:
+    """Delta head output per token: the 8 stacked latent differences of its patch."""
+    return self.num_future * self.patch_dim
+
+
+def _round_up(n: int, multiple: int) -> int:
+  return -(-n // multiple) * multiple
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+  """Loss weights and noise distributions (DESIGN §1, §6)."""
+
+  video_weight: float = 0.5
+  action_weight: float = 1.0
+  delta_weight: float = 0.5
+  align_weight: float = 0.1
+  fourd_weight: float = 0.0  # 0.1 in pretraining phase 2; 0 skips the student branch
+  # Per-source action weights, indexed by `batch.SOURCES` (robot, umi, ego2robot, ego).
+  source_weights: tuple[float, float, float, float] = (1.0, 0.5, 0.1, 0.1)
+  video_shift: float = 5.0
+  action_beta: tuple[float, float] = (1.5, 1.0)
+  # Training-time RTC: prefix d ~ U{0..rtc_max_prefix} (0 disables; post-training uses 16).
+  rtc_max_prefix: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+  """AdamW with linear warm-up then cosine decay, and global-norm clipping."""
+
+  learning_rate: float = 5e-5
+  weight_decay: float = 1e-2
+  warmup_fraction: float = 0.05
+  total_steps: int = 245_000
+  clip_norm: float = 1.0
+  b1: float = 0.9
+  b2: float = 0.999
+  eps: float = 1e-8
+  final_lr_fraction: float = 0.0
+
+
+def _wam_5b() -> ModelConfig:
+  """The paper's model: Wan2.2-TI2V-5B video expert (4,999,787,712 params) + 0.76 B ActionDiT."""
+  return ModelConfig()
+
+
+def _tiny() -> ModelConfig:
+  """Same structure at test size: 4 MoT blocks, widths 64/32, a 64x96 canvas (6 tokens/frame).
+
+  Tap blocks scale with depth (8, 15, 20 of 30 -> 1, 2, 3 of 4). fp32 compute so CPU tests
+  can demand 1e-5 agreement; the bf16 path is exercised by overriding `dtype`.
+  """
+  return ModelConfig(
+      name="tiny", video_dim=64, video_ffn_dim=128, num_heads=2, head_dim=32, num_layers=4,
+      freq_dim=32, text_dim=32, action_dim=32, action_ffn_dim=64, t5_len=16, vlm_len=24,
+      vlm_dim=32, context_multiple=8, canvas_height=64, canvas_width=96,
+      align_source_block=1, align_target_block=3, student_block=2, student_dim=32,
+      student_heads=2, student_ffn_dim=64, dtype="float32", remat="none")
+
+
+PRESETS = {"wam-5b": _wam_5b, "tiny": _tiny}
+
+
+def get(name: str, **overrides) -> ModelConfig:
+  """A named preset, optionally with fields replaced: `get("tiny", attention_kernel="dense")`."""
+  if name not in PRESETS:
+    raise KeyError(f"unknown model preset {name!r}; known: {sorted(PRESETS)}")
+  return dataclasses.replace(PRESETS[name](), **overrides)

@@ -1,0 +1,151 @@
+"""Small building blocks shared by both experts: linear, norms, FFN, timestep embedding.
+
+Precision follows Wan's reference (DESIGN §1): parameters are stored in `param_dtype`
+(fp32), matmuls run in the compute dtype, and norms, modulation and the residual stream stay
+fp32. Every parameter carries its logical axis names in the `logical` metadata field.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from wam_jax import axes
+
+Init = jax.nn.initializers.Initializer
+
+
+def param(rngs: nnx.Rngs, init: Init, shape: Sequence[int], names: Sequence[str | None],
+          dtype=jnp.float32) -> nnx.Param:
+  if len(names) != len(shape):
+    raise ValueError(f"logical names {tuple(names)} do not match shape {tuple(shape)}")
+  return nnx.Param(init(rngs.params(), tuple(shape), dtype), logical=tuple(names))
+
+
+def modulation_init(dim: int) -> Init:
+  """Wan initialises its modulation tables as randn / sqrt(dim)."""
+  def init(key, shape, dtype=jnp.float32):
+    return jax.random.normal(key, shape, dtype) / math.sqrt(dim)
+  return init
+
+
+class Linear(nnx.Module):
+  """y = x @ kernel + bias with kernel [in, out] (PyTorch's weight transposed)."""
+
+  def __init__(self, din: int, dout: int, names: tuple[str | None, str | None], *,
+               rngs: nnx.Rngs, dtype: str = "float32", bias: bool = True,
+               kernel_init: Init = jax.nn.initializers.xavier_uniform()):
+    self.kernel = param(rngs, kernel_init, (din, dout), names)
+    self.bias = param(rngs, jax.nn.initializers.zeros, (dout,), names[1:]) if bias else None
+    self.dtype = dtype
+
+  def __call__(self, x: jax.Array, dtype: str | None = None) -> jax.Array:
+    dtype = dtype or self.dtype
+    y = jnp.dot(x.astype(dtype), self.kernel[...].astype(dtype))
+    if self.bias is not None:
+      y = y + self.bias[...].astype(dtype)
+    return y
+
+
+def layer_norm(x: jax.Array, eps: float) -> jax.Array:
+  """LayerNorm without affine, in fp32."""
+  x = x.astype(jnp.float32)
+  mean = jnp.mean(x, axis=-1, keepdims=True)
+  var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
+  return (x - mean) * jax.lax.rsqrt(var + eps)
+
+
+class LayerNorm(nnx.Module):
+  """Affine LayerNorm (Wan's `norm3` before the ungated cross-attention)."""
+
+  def __init__(self, dim: int, eps: float, *, rngs: nnx.Rngs):
+    self.scale = param(rngs, jax.nn.initializers.ones, (dim,), (axes.EMBED,))
+    self.bias = param(rngs, jax.nn.initializers.zeros, (dim,), (axes.EMBED,))
+    self.eps = eps
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    return layer_norm(x, self.eps) * self.scale[...] + self.bias[...]
+
+
+class RMSNorm(nnx.Module):
+  """RMSNorm over the full width (Wan's qk-norm spans all heads), computed in fp32."""
+
+  def __init__(self, dim: int, eps: float, *, rngs: nnx.Rngs, name: str = axes.EMBED):
+    self.scale = param(rngs, jax.nn.initializers.ones, (dim,), (name,))
+    self.eps = eps
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    dtype = x.dtype
+    x = x.astype(jnp.float32)
+    x = x * jax.lax.rsqrt(jnp.mean(jnp.square(x), axis=-1, keepdims=True) + self.eps)
+    return (x * self.scale[...]).astype(dtype)
+
+
+def gelu_tanh(x: jax.Array) -> jax.Array:
+  return jax.nn.gelu(x, approximate=True)
+
+
+class MLP(nnx.Module):
+  """Linear -> GELU(tanh) -> Linear, as Wan's FFN and its text/time embedders."""
+
+  def __init__(self, din: int, dhidden: int, dout: int, names: tuple[str, str, str], *,
+               rngs: nnx.Rngs, dtype: str, act=gelu_tanh,
+               kernel_init: Init = jax.nn.initializers.xavier_uniform()):
+    self.fc1 = Linear(din, dhidden, names[:2], rngs=rngs, dtype=dtype, kernel_init=kernel_init)
+    self.fc2 = Linear(dhidden, dout, names[1:], rngs=rngs, dtype=dtype, kernel_init=kernel_init)
+    self.act = act
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    return self.fc2(self.act(self.fc1(x)))
+
+
+def sinusoidal(t: jax.Array, dim: int) -> jax.Array:
+  """Wan's timestep embedding: [cos, sin] of t * 10000^(-i/half), t in [0, 1000]."""
+  half = dim // 2
+  freqs = jnp.power(10000.0, -jnp.arange(half, dtype=jnp.float32) / half)
+  angles = t.astype(jnp.float32)[..., None] * freqs
+  return jnp.concatenate([jnp.cos(angles), jnp.sin(angles)], axis=-1)
+
+
+class TimeEmbedding(nnx.Module):
+  """sigma -> (e, e0): Wan's time_embedding MLP (SiLU) and 6-way time_projection, fp32.
+
+  Runs once per distinct sigma segment (a latent frame, or an action token): modulation is
+  constant within a frame, so computing it per frame and broadcasting is exact and keeps the
+  [B, L, 6, D] table out of memory.
+  """
+
+  def __init__(self, freq_dim: int, dim: int, *, rngs: nnx.Rngs):
+    normal = jax.nn.initializers.normal(0.02)
+    self.embed = MLP(freq_dim, dim, dim, (axes.VOCAB, axes.EMBED, axes.EMBED), rngs=rngs,
+                     dtype="float32", act=jax.nn.silu, kernel_init=normal)
+    self.project = Linear(dim, 6 * dim, (axes.EMBED, axes.MLP), rngs=rngs, dtype="float32",
+                          kernel_init=normal)
+    self.freq_dim = freq_dim
+    self.dim = dim
+
+  def __call__(self, sigma: jax.Array) -> tuple[jax.Array, jax.Array]:
+    e = self.embed(sinusoidal(1000.0 * sigma, self.freq_dim))
+    e0 = self.project(jax.nn.silu(e))
+    return e, e0.reshape(*e0.shape[:-1], 6, self.dim)
+
+
+def adaln(x_BLD: jax.Array, shift_BSD: jax.Array, scale_BSD: jax.Array, eps: float) -> jax.Array:
+  """Modulated LayerNorm where each of S segments of L/S tokens shares one shift/scale."""
+  b, l, d = x_BLD.shape
+  s = shift_BSD.shape[1]
+  x = layer_norm(x_BLD, eps).reshape(b, s, l // s, d)
+  x = x * (1.0 + scale_BSD[:, :, None]) + shift_BSD[:, :, None]
+  return x.reshape(b, l, d)
+
+
+def gate(y_BLD: jax.Array, gate_BSD: jax.Array) -> jax.Array:
+  """y * gate per segment, in fp32 (the residual stream's dtype)."""
+  b, l, d = y_BLD.shape
+  s = gate_BSD.shape[1]
+  y = y_BLD.astype(jnp.float32).reshape(b, s, l // s, d) * gate_BSD[:, :, None]
+  return y.reshape(b, l, d)

@@ -1,0 +1,272 @@
+"""WorldActionModel: embeddings, the scanned MoT stack, heads, and the two inference passes.
+
+Layouts (channels last): latents [B, T, h, w, C]; the video stream is T latent frames of
+P = (h/2)(w/2) tokens, ordered A, R, C, Delta, F1..F8 so that every video group's keys are a
+prefix; the action stream is H_a = 32 tokens. sigma is given per segment — one per latent
+frame for video (TI2V's per-token timesteps are constant within a frame), one per token for
+actions — and modulation is computed per segment and broadcast, which is exact.
+
+Letters: B batch, T latent frames, P tokens per frame, L tokens, D width, C context tokens.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+from flax import nnx, struct
+
+from wam_jax import attention, axes, blocks, layers, rope
+from wam_jax.configs import ModelConfig
+from wam_jax.student import FourDStudent
+
+REMAT_POLICIES = {
+    "full": jax.checkpoint_policies.nothing_saveable,
+    "dots": jax.checkpoint_policies.dots_saveable,
+    "dots_no_batch": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
+}
+
+
+def patchify(z_BThwC: jax.Array, patch: int) -> jax.Array:
+  """[B, T, h, w, C] -> [B, T*P, patch*patch*C], features ordered (ph, pw, c) as Wan's head."""
+  b, t, h, w, c = z_BThwC.shape
+  z = z_BThwC.reshape(b, t, h // patch, patch, w // patch, patch, c)
+  return z.transpose(0, 1, 2, 4, 3, 5, 6).reshape(b, t * (h // patch) * (w // patch), -1)
+
+
+def unpatchify(x_BLF: jax.Array, t: int, h: int, w: int, patch: int) -> jax.Array:
+  b = x_BLF.shape[0]
+  x = x_BLF.reshape(b, t, h // patch, w // patch, patch, patch, -1)
+  return x.transpose(0, 1, 2, 4, 3, 5, 6).reshape(b, t, h, w, -1)
+
+
+class ModulatedHead(nnx.Module):
+  """Wan's head: LayerNorm, 2-way modulation from the time embedding e, linear in fp32."""
+
+  def __init__(self, dim: int, out: int, eps: float, *, rngs: nnx.Rngs):
+    self.modulation = layers.param(rngs, layers.modulation_init(dim), (2, dim),
+                                   (None, axes.EMBED))
+    self.head = layers.Linear(dim, out, (axes.EMBED, axes.VOCAB), rngs=rngs, dtype="float32",
+                              kernel_init=jax.nn.initializers.zeros)
+    self.eps = eps
+
+  def __call__(self, x_BLD: jax.Array, e_BSD: jax.Array) -> jax.Array:
+    table = self.modulation[...][None, None] + e_BSD[:, :, None]
+    return self.head(layers.adaln(x_BLD, table[:, :, 0], table[:, :, 1], self.eps))
+
+
+@struct.dataclass
+class Outputs:
+  video_velocity: jax.Array            # [B, F, h, w, C] on the future slices
+  action_velocity: jax.Array           # [B, H_a, 80]
+  delta: jax.Array                     # [B, F, h, w, C] predicted adjacent latent differences
+  taps: Mapping[str, jax.Array]        # intermediate features for L_align / the student
+  descriptor: jax.Array | None = None  # [B, 1430] 4D student output
+
+
+class WorldActionModel(nnx.Module):
+  """Wan2.2-TI2V-5B video expert + ActionDiT coupled by 30 directed MoT blocks."""
+
+  def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+    self.config = cfg
+    dv, da, dt = cfg.video_dim, cfg.action_dim, cfg.dtype
+    normal = jax.nn.initializers.normal(0.02)
+    # Video expert globals, named as Wan's checkpoint.
+    self.patch_embedding = layers.Linear(cfg.patch_dim, dv, (axes.VOCAB, axes.EMBED),
+                                         rngs=rngs, dtype=dt)
+    self.text_embedding = layers.MLP(cfg.text_dim, dv, dv, (axes.VOCAB, axes.EMBED, axes.EMBED),
+                                     rngs=rngs, dtype=dt, kernel_init=normal)
+    self.time_embedding = layers.TimeEmbedding(cfg.freq_dim, dv, rngs=rngs)
+    self.head = ModulatedHead(dv, cfg.patch_dim, cfg.eps, rngs=rngs)
+    # Stacked blocks: every parameter gets a leading `layers` axis; one compiled body.
+    make = nnx.vmap(lambda r: blocks.MoTBlock(cfg, rngs=r), in_axes=0, out_axes=0)
+    self.blocks = nnx.split_rngs(splits=cfg.num_layers)(make)(rngs)
+    # New video-side parts: proprio token, Causal Imprint tokens and the Delta head.
+    self.video_state = layers.Linear(cfg.canonical_dim, dv, (axes.VOCAB, axes.EMBED),
+                                     rngs=rngs, dtype=dt)
+    self.imprint_tokens = layers.param(rngs, normal, (cfg.tokens_per_frame, dv),
+                                       (None, axes.EMBED))
+    self.delta_head = ModulatedHead(dv, cfg.delta_out_dim, cfg.eps, rngs=rngs)
+    # Action expert.
+    self.action_in = layers.Linear(2 * cfg.canonical_dim, da, (axes.VOCAB, axes.EMBED),
+                                   rngs=rngs, dtype=dt)
+    self.action_state = layers.Linear(cfg.canonical_dim, da, (axes.VOCAB, axes.EMBED),
+                                      rngs=rngs, dtype=dt)
+    self.action_time = layers.TimeEmbedding(cfg.freq_dim, da, rngs=rngs)
+    self.vlm_embedding = layers.MLP(cfg.vlm_dim, da, da, (axes.VOCAB, axes.EMBED, axes.EMBED),
+                                    rngs=rngs, dtype=dt, kernel_init=normal)
+    self.action_head = ModulatedHead(da, cfg.canonical_dim, cfg.eps, rngs=rngs)
+    self.student = FourDStudent(cfg, rngs=rngs)
+
+  # ---- inputs --------------------------------------------------------------------------
+  def embed_frames(self, z_BThwC: jax.Array) -> jax.Array:
+    cfg = self.config
+    if z_BThwC.shape[2:] != (cfg.latent_height, cfg.latent_width, cfg.latent_channels):
+      raise ValueError(f"latents of shape {z_BThwC.shape} do not match the config's "
+                       f"[B, T, {cfg.latent_height}, {cfg.latent_width}, {cfg.latent_channels}]")
+    return self.patch_embedding(patchify(z_BThwC, cfg.patch)).astype(jnp.float32)
+
+  def video_context(self, obs: Mapping[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
+    """[T5 tokens; proprio token] padded to a multiple of 64; the 512 T5 slots unmasked."""
+    cfg = self.config
+    t5 = obs["t5_embedding"]
+    if t5.shape[1:] != (cfg.t5_len, cfg.text_dim):
+      raise ValueError(f"t5_embedding of shape {t5.shape} must be [B, {cfg.t5_len}, "
+                       f"{cfg.text_dim}] (zero-padded to t5_len, as Wan does)")
+    ctx = jnp.concatenate([self.text_embedding(t5).astype(jnp.float32),
+                           self.video_state(obs["state"])[:, None].astype(jnp.float32)], 1)
+    return _pad_context(ctx, jnp.ones(ctx.shape[:2], bool), cfg.video_ctx_len)
+
+  def action_context(self, obs: Mapping[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
+    """[VLM tokens padded to vlm_len (key-masked); proprio token] padded to a multiple of 64."""
+    cfg = self.config
+    vlm, mask = obs["vlm_context"], obs["vlm_mask"].astype(bool)
+    if vlm.shape[1] > cfg.vlm_len:
+      raise ValueError(f"VLM context has {vlm.shape[1]} tokens, more than vlm_len="
+                       f"{cfg.vlm_len}; contexts are never truncated — raise vlm_len")
+    if vlm.shape[2] != cfg.vlm_dim or mask.shape != vlm.shape[:2]:
+      raise ValueError(f"vlm_context {vlm.shape} / vlm_mask {mask.shape} do not match "
+                       f"[B, <= {cfg.vlm_len}, {cfg.vlm_dim}] / [B, n]")
+    vlm, mask = _pad_context(vlm, mask, cfg.vlm_len)
+    ctx = self.vlm_embedding(vlm).astype(jnp.float32) * mask[..., None]
+    ctx = jnp.concatenate([ctx, self.action_state(obs["state"])[:, None].astype(jnp.float32)], 1)
+    mask = jnp.concatenate([mask, jnp.ones((mask.shape[0], 1), bool)], 1)
+    return _pad_context(ctx, mask, cfg.action_ctx_len)
+
+  def action_tokens(self, actions_BTA: jax.Array, mask_BTA: jax.Array) -> jax.Array:
+    m = mask_BTA.astype(jnp.float32)
+    return self.action_in(jnp.concatenate([actions_BTA * m, m], -1)).astype(jnp.float32)
+
+  def video_stream(self, obs, sigma_BT: jax.Array, frames) -> blocks.Stream:
+    e, e0 = self.time_embedding(sigma_BT)
+    cos, sin = rope.tables(rope.frame_positions(self.config, frames), self.config.head_dim,
+                           self.config.rope_theta)
+    ctx, mask = self.video_context(obs)
+    return blocks.Stream(e0, cos, sin, ctx, mask), e
+
+  def action_stream(self, obs, sigma_BT: jax.Array) -> tuple[blocks.Stream, jax.Array]:
+    e, e0 = self.action_time(sigma_BT)
+    cos, sin = rope.tables(rope.action_positions(self.config), self.config.head_dim,
+                           self.config.rope_theta)
+    ctx, mask = self.action_context(obs)
+    return blocks.Stream(e0, cos, sin, ctx, mask), e
+
+  # ---- training path -------------------------------------------------------------------
+  def __call__(self, obs: Mapping[str, jax.Array], future_BFhwC: jax.Array,
+               future_sigma_BF: jax.Array, actions_BTA: jax.Array, action_sigma_BT: jax.Array,
+               *, align: bool = True, student: bool = True) -> Outputs:
+    """Full training forward over A R C Delta F | Act (inputs already noised)."""
+    cfg = self.config
+    b, p = future_BFhwC.shape[0], cfg.tokens_per_frame
+    x_v = jnp.concatenate([
+        self.embed_frames(obs["observed_latents"]),
+        jnp.broadcast_to(self.imprint_tokens[...], (b, p, cfg.video_dim)),
+        self.embed_frames(future_BFhwC)], 1)
+    sigma_v = jnp.concatenate([jnp.zeros((b, 4)), future_sigma_BF.astype(jnp.float32)], 1)
+    video, e_v = self.video_stream(obs, sigma_v, [0, 1, 2, 2] + list(range(3, 3 + cfg.num_future)))
+    action, e_a = self.action_stream(obs, action_sigma_BT)
+    x_a = self.action_tokens(actions_BTA, obs["action_mask"])
+    layout = attention.training_layout(p, cfg.num_future, cfg.action_horizon)
+
+    taps = {}
+    if align:
+      taps["align_source"] = (cfg.align_source_block, slice(3 * p, 4 * p))
+      taps["align_target"] = (cfg.align_target_block, slice(x_v.shape[1] - p, x_v.shape[1]))
+    if student:
+      taps["student"] = (cfg.student_block, slice(0, 3 * p))
+    step = lambda blk, xv, xa: blocks.mot_block(blk, xv, xa, video, action, layout, cfg)
+    x_v, x_a, tapped = self._scan(step, x_v, x_a, taps)
+
+    future = self.head(x_v[:, 4 * p:], e_v[:, 4:])
+    delta = self.delta_head(x_v[:, 3 * p:4 * p], e_v[:, 3:4])
+    delta = delta.reshape(b, p, cfg.num_future, -1).transpose(0, 2, 1, 3).reshape(b, -1, cfg.patch_dim)
+    unpatch = lambda x: unpatchify(x, cfg.num_future, cfg.latent_height, cfg.latent_width, cfg.patch)
+    return Outputs(
+        video_velocity=unpatch(future), action_velocity=self.action_head(x_a, e_a),
+        delta=unpatch(delta), taps={k: v for k, v in tapped.items() if k != "student"},
+        descriptor=self.student(tapped["student"]) if student else None)
+
+  def _scan(self, step, x_v, x_a, taps):
+    """Scan `step` over the stacked blocks; `taps` records slices of x_v after given blocks.
+
+    Taps are carried and selected with `where`, outside the rematerialised block, so they
+    add no per-layer residuals to the backward pass.
+    """
+    graphdef, params = nnx.split(self.blocks)
+
+    def block_fn(p, xv, xa):
+      return step(nnx.merge(graphdef, p), xv, xa)
+
+    if self.config.remat != "none":
+      block_fn = jax.checkpoint(block_fn, prevent_cse=False,
+                                policy=REMAT_POLICIES[self.config.remat])
+
+    def body(carry, xs):
+      xv, xa, tapped = carry
+      p, i = xs
+      xv, xa = block_fn(p, xv, xa)
+      tapped = {k: jnp.where(i == taps[k][0] - 1, xv[:, taps[k][1]], v) for k, v in tapped.items()}
+      return (xv, xa, tapped), None
+
+    init = {k: jnp.zeros_like(x_v[:, sl]) for k, (_, sl) in taps.items()}
+    (x_v, x_a, tapped), _ = jax.lax.scan(
+        body, (x_v, x_a, init), (params, jnp.arange(self.config.num_layers)))
+    return x_v, x_a, tapped
+
+  # ---- inference passes ----------------------------------------------------------------
+  def prefill(self, obs: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+    """One video-expert pass over A/R/C/Delta; the per-layer K/V the action loop needs.
+
+    The cache holds, per layer, the self-attention K/V of the 4P prefix tokens (after
+    qk-norm and RoPE) and the action expert's cross-attention K/V of C^a. The video-side
+    cross-attention K/V are consumed inside this pass: no later step reads them.
+    """
+    cfg = self.config
+    b, p = obs["observed_latents"].shape[0], cfg.tokens_per_frame
+    x_v = jnp.concatenate([self.embed_frames(obs["observed_latents"]),
+                           jnp.broadcast_to(self.imprint_tokens[...], (b, p, cfg.video_dim))], 1)
+    video, _ = self.video_stream(obs, jnp.zeros((b, 4)), [0, 1, 2, 2])
+    ctx_a, ctx_mask_a = self.action_context(obs)
+    layout = attention.prefill_layout(p)
+    graphdef, params = nnx.split(self.blocks)
+
+    def body(xv, p_layer):
+      blk = nnx.merge(graphdef, p_layer)
+      xv, kv, _ = blocks.video_block(blk.video, xv, video, layout, cfg)
+      return xv, (kv, blk.action.context_kv(ctx_a))
+
+    _, (kv, ctx_kv) = jax.lax.scan(body, x_v, params)
+    return {"k": kv[0], "v": kv[1], "ctx_k": ctx_kv[0], "ctx_v": ctx_kv[1],
+            "ctx_mask": ctx_mask_a, "action_mask": obs["action_mask"].astype(bool),
+            "state": obs["state"]}
+
+  def action_velocity(self, cache: Mapping[str, jax.Array], actions_BTA: jax.Array,
+                      sigma_BT: jax.Array) -> jax.Array:
+    """The action expert alone against the cache: velocity [B, H_a, 80]."""
+    cfg = self.config
+    e, e0 = self.action_time(sigma_BT)
+    cos, sin = rope.tables(rope.action_positions(cfg), cfg.head_dim, cfg.rope_theta)
+    stream = blocks.Stream(e0, cos, sin, None, cache["ctx_mask"])
+    x_a = self.action_tokens(actions_BTA, cache["action_mask"])
+    graphdef, params = nnx.split(self.blocks.action)
+
+    def body(xa, xs):
+      p_layer, k, v, ck, cv = xs
+      return blocks.action_block(nnx.merge(graphdef, p_layer), xa, stream, (k, v), (ck, cv), cfg), None
+
+    x_a, _ = jax.lax.scan(body, x_a, (params, cache["k"], cache["v"], cache["ctx_k"], cache["ctx_v"]))
+    return self.action_head(x_a, e)
+
+
+def _pad_context(ctx_BCD: jax.Array, mask_BC: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
+  pad = n - ctx_BCD.shape[1]
+  if pad < 0:
+    raise ValueError(f"context of {ctx_BCD.shape[1]} tokens exceeds its padded length {n}")
+  return (jnp.pad(ctx_BCD, ((0, 0), (0, pad), (0, 0))),
+          jnp.pad(mask_BC, ((0, 0), (0, pad)), constant_values=False))
+
+
+def init(cfg: ModelConfig, seed: int = 0) -> WorldActionModel:
+  return WorldActionModel(cfg, rngs=nnx.Rngs(seed))
