@@ -34,7 +34,7 @@ def test_tiny_keeps_structure_and_scales_taps():
   for field in ("align_source_block", "student_block", "align_target_block"):
     assert getattr(tiny, field) == round(getattr(full, field) * tiny.num_layers / full.num_layers)
   assert tiny.num_future == full.num_future and tiny.action_horizon == full.action_horizon
-  assert tiny.canonical_dim == 80 and tiny.latent_channels == 48
+  assert tiny.canonical_dim == 80 and tiny.patch_dim < tiny.video_dim
 
 
 def test_presets_are_frozen_and_validated():

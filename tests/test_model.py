@@ -95,7 +95,7 @@ def test_outputs_and_taps_have_design_shapes(forward, tiny_cfg, tiny_batch):
   assert out.action_velocity.shape == (4, 32, 80)
   assert out.descriptor.shape == (4, 1430)
   p = tiny_cfg.tokens_per_frame
-  assert out.taps["align_source"].shape == out.taps["align_target"].shape == (4, p, 64)
+  assert out.taps["align_source"].shape == out.taps["align_target"].shape == (4, p, tiny_cfg.video_dim)
   assert np.isfinite(np.asarray(out.action_velocity)).all()
 
 
@@ -136,7 +136,7 @@ def test_batch_validation_names_the_field(tiny_cfg):
   with pytest.raises(ValueError, match=r"missing field 'state'.*actions: shape \(2, 16, 80\)"):
     validate(bad, tiny_cfg)
   with pytest.raises(ValueError, match="latents of shape"):
-    WorldActionModel(tiny_cfg, rngs=nnx.Rngs(0)).embed_frames(jnp.zeros((1, 3, 5, 6, 48)))
+    WorldActionModel(tiny_cfg, rngs=nnx.Rngs(0)).embed_frames(jnp.zeros((1, 3, 5, 6, 16)))
 
 
 def test_example_batch_is_realistic(tiny_cfg):

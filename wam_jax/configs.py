@@ -178,14 +178,17 @@ def _wam_5b() -> ModelConfig:
 
 
 def _tiny() -> ModelConfig:
-  """Same structure at test size: 4 MoT blocks, widths 64/32, a 64x96 canvas (6 tokens/frame).
+  """Same structure at test size: 4 MoT blocks, widths 128/64, a 64x96 canvas (6 tokens/frame).
 
-  Tap blocks scale with depth (8, 15, 20 of 30 -> 1, 2, 3 of 4). fp32 compute so CPU tests
+  Tap blocks scale with depth (8, 15, 20 of 30 -> 1, 2, 3 of 4). 16 latent channels keep the
+  patch (64 features) narrower than the stream, as 192 < 3072 in the real model — a stream
+  narrower than its input cannot carry the noise it must predict. fp32 compute so CPU tests
   can demand 1e-5 agreement; the bf16 path is exercised by overriding `dtype`.
   """
   return ModelConfig(
-      name="tiny", video_dim=64, video_ffn_dim=128, num_heads=2, head_dim=32, num_layers=4,
-      freq_dim=32, text_dim=32, action_dim=32, action_ffn_dim=64, t5_len=16, vlm_len=24,
+      name="tiny", video_dim=128, video_ffn_dim=256, num_heads=4, head_dim=32, num_layers=4,
+      latent_channels=16, freq_dim=32, text_dim=32, action_dim=64, action_ffn_dim=128,
+      t5_len=16, vlm_len=24,
       vlm_dim=32, context_multiple=8, canvas_height=64, canvas_width=96,
       align_source_block=1, align_target_block=3, student_block=2, student_dim=32,
       student_heads=2, student_ffn_dim=64, dtype="float32", remat="none")

@@ -1,0 +1,60 @@
+import chex
+import numpy as np
+import jax
+import jax.numpy as jnp
+import pytest
+from flax import nnx
+
+from wam_jax import inference
+from wam_jax.batch import observation
+
+
+@pytest.fixture(scope="module")
+def jitted(tiny_model):
+  graphdef, params = nnx.split(tiny_model)
+  prefill = jax.jit(chex.assert_max_traces(
+      lambda p, o: inference.prefill_fn(graphdef, p, o), n=1))
+  sample = jax.jit(chex.assert_max_traces(
+      lambda p, c, r, x, n: inference.sample_fn(graphdef, p, c, r, x, n, num_steps=10), n=1))
+  return params, prefill, sample
+
+
+def test_action_loop_holds_prefix_and_never_retraces(jitted, tiny_batch):
+  params, prefill, sample = jitted
+  cache = prefill(params, observation(tiny_batch))
+  prefix = jnp.where(tiny_batch["action_mask"], tiny_batch["actions"], 0.0)
+  outs = []
+  for i, d in enumerate([0, 5, 16, 3]):
+    outs.append(sample(params, cache, jax.random.key(i), prefix, jnp.int32(d)))
+    np.testing.assert_array_equal(outs[-1][:, :d], prefix[:, :d])
+  cache2 = prefill(params, observation(dict(tiny_batch, state=tiny_batch["state"] + 1)))
+  sample(params, cache2, jax.random.key(0), prefix, jnp.int32(2))  # new values, same trace
+  mask = tiny_batch["action_mask"]
+  assert float(jnp.abs(outs[0] * ~mask).max()) == 0.0  # masked dims are zero
+  assert float(jnp.abs(outs[0] - outs[1]).max()) > 1e-3
+
+
+def test_sampling_is_deterministic_per_rng(tiny_model, tiny_batch):
+  cache = inference.prefill(tiny_model, observation(tiny_batch))
+  a = inference.sample_actions(tiny_model, cache, jax.random.key(1), 4)
+  b = inference.sample_actions(tiny_model, cache, jax.random.key(1), 4)
+  c = inference.sample_actions(tiny_model, cache, jax.random.key(2), 4)
+  np.testing.assert_array_equal(a, b)
+  assert float(jnp.abs(a - c).max()) > 1e-3
+
+
+def test_one_euler_step_matches_the_velocity(tiny_model, tiny_batch):
+  cache = inference.prefill(tiny_model, observation(tiny_batch))
+  rng = jax.random.key(5)
+  x0 = jax.random.normal(rng, cache["action_mask"].shape)
+  v = tiny_model.action_velocity(cache, x0, jnp.ones((4, 32)))
+  out = inference.sample_actions(tiny_model, cache, rng, num_steps=1)
+  np.testing.assert_allclose(out, (x0 - v) * cache["action_mask"], rtol=1e-5, atol=1e-5)
+
+
+def test_cache_layout(tiny_cfg, tiny_model, tiny_batch):
+  cache = inference.prefill(tiny_model, observation(tiny_batch))
+  L, p = tiny_cfg.num_layers, tiny_cfg.tokens_per_frame
+  assert cache["k"].shape == (L, 4, 4 * p, tiny_cfg.num_heads, tiny_cfg.head_dim)
+  assert cache["ctx_k"].shape == (L, 4, tiny_cfg.action_ctx_len, tiny_cfg.action_cross_heads,
+                                  tiny_cfg.head_dim)

@@ -1,0 +1,92 @@
+import chex
+import numpy as np
+import jax
+import jax.numpy as jnp
+import optax
+import pytest
+from flax import nnx
+
+from conftest import randomize_heads
+from wam_jax import configs, inference, train
+from wam_jax.batch import example_batch, observation
+from wam_jax.model import WorldActionModel
+
+
+def test_schedule_warmup_then_cosine():
+  cfg = configs.OptimConfig(learning_rate=1e-3, total_steps=1000)
+  s = train.learning_rate_schedule(cfg)
+  np.testing.assert_allclose(s(0), 0.0)
+  np.testing.assert_allclose(s(25), 5e-4, rtol=1e-5)   # linear warm-up over 5% = 50 steps
+  np.testing.assert_allclose(s(50), 1e-3, rtol=1e-5)
+  np.testing.assert_allclose(s(525), 5e-4, rtol=1e-3)  # cosine midpoint
+  np.testing.assert_allclose(s(1000), 0.0, atol=1e-9)
+
+
+def test_defaults_are_the_papers():
+  cfg = configs.OptimConfig()
+  assert (cfg.learning_rate, cfg.weight_decay, cfg.warmup_fraction) == (5e-5, 1e-2, 0.05)
+
+
+def test_clipping_bounds_the_update():
+  tx = train.make_optimizer(configs.OptimConfig(learning_rate=1.0, total_steps=20, clip_norm=1.0,
+                                                weight_decay=0.0))
+  params = {"w": jnp.ones((8, 8))}
+  clipped = optax.clip_by_global_norm(1.0).update({"w": 1e6 * jnp.ones((8, 8))}, None)[0]
+  np.testing.assert_allclose(optax.global_norm(clipped), 1.0, rtol=1e-5)
+  state = tx.init(params)
+  upd, _ = tx.update({"w": 1e6 * jnp.ones((8, 8))}, state, params)
+  assert np.isfinite(np.asarray(upd["w"])).all()
+
+
+@pytest.fixture(scope="module")
+def state_and_step(tiny_cfg):
+  model = randomize_heads(WorldActionModel(tiny_cfg, rngs=nnx.Rngs(0)))
+  st = train.create_train_state(model, configs.OptimConfig(learning_rate=1e-3, total_steps=100))
+  loss_cfg = configs.LossConfig(fourd_weight=0.1)
+  counted = chex.assert_max_traces(lambda s, b, r: train.train_step(s, b, r, loss_cfg), n=1)
+  return st, jax.jit(counted, donate_argnums=(0,))
+
+
+def test_train_step_updates_donates_and_never_retraces(state_and_step, tiny_batch):
+  st, step = state_and_step
+  before = jax.tree.map(np.array, st.params)  # copies: a zero-copy view blocks donation
+  leaf = jax.tree.leaves(st.params)[0]
+  st, m0 = step(st, tiny_batch, jax.random.key(0))
+  assert leaf.is_deleted()  # the old state's buffers were donated
+  for i in range(3):  # new batch values and rngs, same shapes: no retrace (chex would raise)
+    batch = jax.tree.map(jnp.asarray, example_batch(configs.get("tiny"), 4, seed=i + 1))
+    st, m = step(st, batch, jax.random.key(i + 1))
+    jax.block_until_ready(m)
+  assert int(st.step) == 4
+  for k in ("loss/total", "loss/video", "loss/action", "loss/delta", "loss/align", "loss/4d",
+            "grad_norm", "learning_rate"):
+    assert np.isfinite(float(m[k])), k
+  changed = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - b).max()), st.params, before)
+  assert min(jax.tree.leaves(changed)) > 0  # every parameter, student included, is trained
+
+
+@pytest.mark.slow
+def test_tiny_model_overfits_one_batch_and_reproduces_its_chunk(tiny_cfg):
+  batch = jax.tree.map(jnp.asarray, example_batch(tiny_cfg, 4, seed=0))
+  batch["source"] = jnp.zeros(4, jnp.int32)  # all robot: full action weight on every sample
+  model = WorldActionModel(tiny_cfg, rngs=nnx.Rngs(0))
+  steps = 500
+  st = train.create_train_state(model, configs.OptimConfig(learning_rate=1e-2, total_steps=steps,
+                                                           weight_decay=0.0))
+  step = train.jit_train_step(configs.LossConfig(fourd_weight=0.1))
+  losses = []
+  for i in range(steps):
+    st, m = step(st, batch, jax.random.key(i))
+    losses.append(float(m["loss/total"]))
+  first, last = np.mean(losses[:20]), np.mean(losses[-20:])
+  print(f"overfit: total loss {first:.3f} -> {last:.4f} ({first / last:.1f}x)")
+  assert first / last >= 10
+
+  model = st.model()
+  cache = inference.prefill(model, observation(batch))
+  pred = inference.sample_actions(model, cache, jax.random.key(123), num_steps=10)
+  mask = batch["action_mask"]
+  err = float(jnp.sqrt(jnp.sum(jnp.square(pred - batch["actions"]) * mask) / jnp.sum(mask)))
+  scale = float(jnp.sqrt(jnp.sum(jnp.square(batch["actions"]) * mask) / jnp.sum(mask)))
+  print(f"overfit: action-loop RMSE {err:.4f} vs chunk RMS {scale:.3f}")
+  assert err < 0.25 * scale  # measured 0.126 vs RMS 0.63 (20%) at 500 steps
