@@ -1,0 +1,44 @@
+"""Logical-axis rules: the model's axis names -> mesh axes, and parameter shardings.
+
+Parameters carry their logical names in the `logical` metadata; the stacked MoT blocks add a
+leading `layers` axis that vmap does not name, so it is prepended here from the rank.
+"""
+
+from __future__ import annotations
+
+import jax
+from flax import nnx
+from jax.sharding import NamedSharding, PartitionSpec
+
+from wam_jax import axes
+
+# DESIGN §8 defaults: batch over (data, fsdp); parameters' embed over fsdp; heads/mlp over tensor.
+DEFAULT_RULES: tuple[tuple[str, str | tuple[str, ...] | None], ...] = (
+    (axes.BATCH, ("data", "fsdp")),
+    (axes.EMBED, "fsdp"),
+    (axes.HEADS, "tensor"),
+    (axes.MLP, "tensor"),
+    (axes.SEQ, None), (axes.HEAD_DIM, None), (axes.CTX, None), (axes.LAYERS, None),
+    (axes.VOCAB, None),
+)
+
+
+def logical_names(var: nnx.Variable) -> tuple[str | None, ...]:
+  names = tuple(var.get_metadata().get("logical", ()))
+  ndim = len(var.get_value().shape)
+  if len(names) > ndim:
+    raise ValueError(f"parameter of shape {var.get_value().shape} has more logical names than dims: {names}")
+  return (axes.LAYERS,) * (ndim - len(names)) + names
+
+
+def param_specs(state: nnx.State, rules=DEFAULT_RULES, mesh_axes=("data", "fsdp", "tensor")):
+  """PartitionSpec per parameter, as a tree matching `state`."""
+  rules = dict(rules)
+  return jax.tree.map(lambda v: axes.to_spec(logical_names(v), rules, mesh_axes), state,
+                      is_leaf=lambda x: isinstance(x, nnx.Variable))
+
+
+def param_shardings(state: nnx.State, mesh: jax.sharding.Mesh, rules=DEFAULT_RULES):
+  specs = param_specs(state, rules, mesh.axis_names)
+  return jax.tree.map(lambda s: NamedSharding(mesh, s), specs,
+                      is_leaf=lambda x: isinstance(x, PartitionSpec))

@@ -1,0 +1,28 @@
+"""The GPU benchmark scripts run end to end (tiny preset, CPU) and report sane numbers."""
+
+import math
+
+import pytest
+
+from experiments import bench_infer, bench_train, flops
+from wam_jax import configs
+
+
+def test_flop_counts_match_hand_arithmetic():
+  cfg = configs.get("wam-5b")
+  f = flops.train_step_flops(cfg, 1)
+  # Video matmuls ~ 6 x (video-block matmul params) x video tokens, plus context K/V.
+  block = 8 * 3072 ** 2 + 2 * 3072 * 14336
+  approx = 6 * 30 * (1152 * block + 576 * 2 * 3072 ** 2)
+  assert math.isclose(f["video_matmul"], approx, rel_tol=1e-9)
+  # Self-attention pairs of the groups plan: 288^2 + 96*384 + 768*1152 + 32*416.
+  pairs = 288 ** 2 + 96 * 384 + 768 * 1152 + 32 * 416
+  assert math.isclose(f["self_attention"], 3 * 30 * 4 * pairs * 3072, rel_tol=1e-9)
+
+
+@pytest.mark.slow
+def test_bench_scripts_run_on_tiny():
+  r = bench_train.main(bench_train.Args(preset="tiny", layers=2, batch=2, impl="xla", steps=2))
+  assert r["step_ms"] > 0 and math.isfinite(r["loss"]) and r["layers"] == 2
+  r = bench_infer.main(bench_infer.Args(preset="tiny", impl="xla", calls=3, steps=4))
+  assert 0 < r["prefill_ms_p50"] and r["loop_ms_p50"] > r["one_step_call_ms_p50"] * 0.5
