@@ -12,7 +12,7 @@ def test_flop_counts_match_hand_arithmetic():
   cfg = configs.get("wam-5b")
   f = flops.train_step_flops(cfg, 1)
   # Video matmuls ~ 6 x (video-block matmul params) x video tokens, plus context K/V.
-  block = 8 * 3072 ** 2 + 2 * 3072 * 14336
+  block = 6 * 3072 ** 2 + 2 * 3072 * 14336  # self q,k,v,o + cross q,o + FFN
   approx = 6 * 30 * (1152 * block + 576 * 2 * 3072 ** 2)
   assert math.isclose(f["video_matmul"], approx, rel_tol=1e-9)
   # Self-attention pairs of the groups plan: 288^2 + 96*384 + 768*1152 + 32*416.
