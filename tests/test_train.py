@@ -27,6 +27,15 @@ def test_defaults_are_the_papers():
   assert (cfg.learning_rate, cfg.weight_decay, cfg.warmup_fraction) == (5e-5, 1e-2, 0.05)
 
 
+def test_weight_decay_only_on_kernels(tiny_model):
+  from flax import nnx as _nnx
+  mask = train._decay_mask(_nnx.state(tiny_model, _nnx.Param))
+  flat = {jax.tree_util.keystr(p): v for p, v in jax.tree_util.tree_flatten_with_path(mask)[0]}
+  assert all(v for k, v in flat.items() if "kernel" in k)
+  assert not any(v for k, v in flat.items() if "kernel" not in k)
+  assert any("bias" in k for k in flat) and any("modulation" in k for k in flat)
+
+
 def test_clipping_bounds_the_update():
   tx = train.make_optimizer(configs.OptimConfig(learning_rate=1.0, total_steps=20, clip_norm=1.0,
                                                 weight_decay=0.0))

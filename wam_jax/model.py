@@ -139,7 +139,7 @@ class WorldActionModel(nnx.Module):
     m = mask_BTA.astype(jnp.float32)
     return self.action_in(jnp.concatenate([actions_BTA * m, m], -1)).astype(jnp.float32)
 
-  def video_stream(self, obs, sigma_BT: jax.Array, frames) -> blocks.Stream:
+  def video_stream(self, obs, sigma_BT: jax.Array, frames) -> tuple[blocks.Stream, jax.Array]:
     e, e0 = self.time_embedding(sigma_BT)
     cos, sin = rope.tables(rope.frame_positions(self.config, frames), self.config.head_dim,
                            self.config.rope_theta)

@@ -30,8 +30,10 @@ def learning_rate_schedule(cfg: OptimConfig) -> optax.Schedule:
 
 
 def _decay_mask(params):
-  """Decay matrices only: no weight decay on biases, norm scales and 1-D tables."""
-  return jax.tree.map(lambda p: p.ndim >= 2 and p.shape[-1] > 1 and p.shape[-2] > 6, params)
+  """Decay linear kernels only: not biases, norm scales, modulation tables or learned tokens."""
+  def is_kernel(path, _):
+    return any(getattr(k, "key", getattr(k, "name", None)) == "kernel" for k in path[-2:])
+  return jax.tree_util.tree_map_with_path(is_kernel, params)
 
 
 def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
