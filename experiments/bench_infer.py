@@ -10,7 +10,6 @@ the measured copy bandwidth and FLOPs over the measured matmul rate.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 
 import numpy as np
@@ -19,7 +18,7 @@ import jax.numpy as jnp
 import tyro
 from flax import nnx
 
-from experiments import flops
+from experiments import benchlog, flops
 from wam_jax import configs, inference
 from wam_jax.batch import example_batch, observation
 from wam_jax.model import WorldActionModel
@@ -80,13 +79,8 @@ def main(a: Args) -> dict:
          "total_ms_p50": pct(t_tot, 50), "total_ms_p99": pct(t_tot, 99),
          "floor_prefill_ms": round(1e3 * floor_pre, 2), "floor_step_ms": round(1e3 * floor_step, 3),
          "floor_total_ms": round(1e3 * (floor_pre + a.steps * floor_step), 2),
-         "compile_prefill_s": round(c_pre, 1), "compile_loop_s": round(c_samp, 1),
-         "device": jax.devices()[0].device_kind, "jax": jax.__version__}
-  print(json.dumps(res), flush=True)
-  if a.out:
-    with open(a.out, "a") as fh:
-      fh.write(json.dumps(res) + "\n")
-  return res
+         "compile_prefill_s": round(c_pre, 1), "compile_loop_s": round(c_samp, 1)}
+  return benchlog.emit(res, a.out)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,6 @@ memory. MFU counts useful FLOPs only: 3x the forward's matmuls and attention (se
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 
 import numpy as np
@@ -20,7 +19,7 @@ import jax.numpy as jnp
 import tyro
 from flax import nnx
 
-from experiments import flops
+from experiments import benchlog, flops
 from wam_jax import configs, train
 from wam_jax.batch import example_batch
 from wam_jax.model import WorldActionModel
@@ -76,13 +75,8 @@ def main(a: Args) -> dict:
          "tflops": round(total / step_s / 1e12, 1), "mfu": round(total / step_s / a.peak, 3),
          "attention_share": round((f["self_attention"] + f["cross_attention"]) / total, 3),
          "peak_gib": round(stats.get("peak_bytes_in_use", 0) / 2**30, 1),
-         "loss": round(float(m["loss/total"]), 4), "device": jax.devices()[0].device_kind,
-         "jax": jax.__version__}
-  print(json.dumps(res), flush=True)
-  if a.out:
-    with open(a.out, "a") as fh:
-      fh.write(json.dumps(res) + "\n")
-  return res
+         "loss": round(float(m["loss/total"]), 4)}
+  return benchlog.emit(res, a.out)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,17 @@
+"""One JSON line per benchmark result: printed, and appended to a log when asked."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+
+
+def emit(result: dict, out: str | None) -> dict:
+  result = dict(result, device=jax.devices()[0].device_kind, jax=jax.__version__)
+  line = json.dumps(result)
+  print(line, flush=True)
+  if out:
+    with open(out, "a") as fh:
+      fh.write(line + "\n")
+  return result
