@@ -58,3 +58,5 @@ def test_cache_layout(tiny_cfg, tiny_model, tiny_batch):
   assert cache["k"].shape == (L, 4, 4 * p, tiny_cfg.num_heads, tiny_cfg.head_dim)
   assert cache["ctx_k"].shape == (L, 4, tiny_cfg.action_ctx_len, tiny_cfg.action_cross_heads,
                                   tiny_cfg.head_dim)
+  assert cache["video_ctx_v"].shape == (L, 4, tiny_cfg.video_ctx_len, tiny_cfg.video_cross_heads,
+                                        tiny_cfg.head_dim)

@@ -220,8 +220,8 @@ class WorldActionModel(nnx.Module):
     """One video-expert pass over A/R/C/Delta; the per-layer K/V the action loop needs.
 
     The cache holds, per layer, the self-attention K/V of the 4P prefix tokens (after
-    qk-norm and RoPE) and the action expert's cross-attention K/V of C^a. The video-side
-    cross-attention K/V are consumed inside this pass: no later step reads them.
+    qk-norm and RoPE) and the cross-attention K/V of both contexts: C^a's feed every action
+    step; C^v's are kept for callers that re-prefill under the same instruction.
     """
     cfg = self.config
     b, p = obs["observed_latents"].shape[0], cfg.tokens_per_frame
@@ -234,11 +234,12 @@ class WorldActionModel(nnx.Module):
 
     def body(xv, p_layer):
       blk = nnx.merge(graphdef, p_layer)
-      xv, kv, _ = blocks.video_block(blk.video, xv, video, layout, cfg)
-      return xv, (kv, blk.action.context_kv(ctx_a))
+      xv, kv, video_ctx_kv = blocks.video_block(blk.video, xv, video, layout, cfg)
+      return xv, (kv, blk.action.context_kv(ctx_a), video_ctx_kv)
 
-    _, (kv, ctx_kv) = jax.lax.scan(body, x_v, params)
+    _, (kv, ctx_kv, video_ctx_kv) = jax.lax.scan(body, x_v, params)
     return {"k": kv[0], "v": kv[1], "ctx_k": ctx_kv[0], "ctx_v": ctx_kv[1],
+            "video_ctx_k": video_ctx_kv[0], "video_ctx_v": video_ctx_kv[1],
             "ctx_mask": ctx_mask_a, "action_mask": obs["action_mask"].astype(bool),
             "state": obs["state"]}
 
