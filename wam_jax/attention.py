@@ -117,8 +117,12 @@ def directed_attention(q_BLHK: jax.Array, k_BSHK: jax.Array, v_BSHK: jax.Array,
 
 
 def cross_attention(q_BLHK, k_BSHK, v_BSHK, key_mask_BS, implementation: str | None = None):
-  """Attention to a padded context; `key_mask_BS` marks real context tokens."""
-  mask = key_mask_BS[:, None, None, :]
+  """Attention to a padded context; `key_mask_BS` marks real context tokens.
+
+  The mask is materialised per query ([B, 1, L, S]): cuDNN rejects a broadcast query axis.
+  """
+  b, l, s = q_BLHK.shape[0], q_BLHK.shape[1], k_BSHK.shape[1]
+  mask = jnp.broadcast_to(key_mask_BS[:, None, None, :], (b, 1, l, s))
   return sdpa(q_BLHK, k_BSHK, v_BSHK, mask=mask, implementation=implementation)
 
 
