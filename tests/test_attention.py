@@ -78,3 +78,23 @@ def test_layout_length_mismatch_is_a_clear_error():
   q, k, v = _qkv(attn.prefill_layout(6))
   with pytest.raises(ValueError, match="do not match layouts"):
     attn.directed_attention(q, k, v, layout, layout)
+
+
+def test_cudnn_request_falls_back_to_xla_where_rejected(caplog):
+  layout = attn.training_layout(6, 8, 32)
+  q, k, v = _qkv(layout, seed=2)
+  ref = attn.directed_attention(q, k, v, layout, layout, "groups", "xla")
+  with caplog.at_level("WARNING"):
+    out = attn.directed_attention(q, k, v, layout, layout, "groups", "cudnn")
+  np.testing.assert_array_equal(out, ref)
+  if jax.default_backend() == "cpu":
+    assert "using XLA" in caplog.text
+
+
+def test_cross_attention_lengths_equal_a_key_mask():
+  q, k, v = _qkv((("A", 8),), seed=3)
+  k, v = k[:, :6], v[:, :6]
+  lengths = jnp.array([2, 6])
+  mask = (jnp.arange(6)[None] < lengths[:, None])[:, None, None, :]
+  np.testing.assert_allclose(attn.cross_attention(q, k, v, lengths),
+                             attn.sdpa(q, k, v, mask=mask), rtol=1e-6, atol=1e-6)

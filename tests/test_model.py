@@ -99,17 +99,29 @@ def test_outputs_and_taps_have_design_shapes(forward, tiny_cfg, tiny_batch):
   assert np.isfinite(np.asarray(out.action_velocity)).all()
 
 
-def test_vlm_context_padding_and_overflow(tiny_model, tiny_cfg, tiny_batch):
+def test_vlm_context_padding_holes_and_overflow(tiny_model, tiny_cfg, tiny_batch):
   obs = observation(tiny_batch)
   n = 10
   short = dict(obs, vlm_context=obs["vlm_context"][:, :n], vlm_mask=jnp.ones((4, n), bool))
   padded = dict(obs, vlm_context=obs["vlm_context"].at[:, n:].set(5.0),
                 vlm_mask=jnp.arange(tiny_cfg.vlm_len)[None].repeat(4, 0) < n)
-  a = tiny_model.prefill(short)
-  b = tiny_model.prefill(padded)
-  np.testing.assert_allclose(a["ctx_k"] * a["ctx_mask"][None, :, :, None, None],
-                             b["ctx_k"] * b["ctx_mask"][None, :, :, None, None], atol=1e-6)
-  np.testing.assert_array_equal(a["ctx_mask"], b["ctx_mask"])
+  a, b = tiny_model.prefill(short), tiny_model.prefill(padded)
+  np.testing.assert_array_equal(a["ctx_len"], 1 + n)
+  np.testing.assert_array_equal(b["ctx_len"], 1 + n)
+  np.testing.assert_allclose(a["ctx_k"][:, :, :1 + n], b["ctx_k"][:, :, :1 + n], atol=1e-6)
+  # Holes in the mask: valid tokens are gathered to the front, so the result equals the
+  # same tokens given left-aligned.
+  holes = jnp.zeros((4, tiny_cfg.vlm_len), bool).at[:, 3:20:2].set(True)
+  scattered = dict(obs, vlm_mask=holes)
+  idx = jnp.arange(3, 20, 2)
+  aligned = dict(obs, vlm_context=obs["vlm_context"][:, idx], vlm_mask=jnp.ones((4, len(idx)), bool))
+  x = jax.random.normal(jax.random.key(0), (4, 32, 80))
+  sig = jnp.full((4, 32), 0.5)
+  va = tiny_model.action_velocity(tiny_model.prefill(scattered), x, sig)
+  vb = tiny_model.action_velocity(tiny_model.prefill(aligned), x, sig)
+  np.testing.assert_allclose(va, vb, rtol=1e-5, atol=1e-6)
+  vc = tiny_model.action_velocity(tiny_model.prefill(dict(obs, vlm_mask=~holes)), x, sig)
+  assert rel_err(vc, va) > 1e-3  # the mask matters
   too_long = dict(obs, vlm_context=jnp.zeros((4, tiny_cfg.vlm_len + 1, tiny_cfg.vlm_dim)),
                   vlm_mask=jnp.ones((4, tiny_cfg.vlm_len + 1), bool))
   with pytest.raises(ValueError, match="never truncated"):

@@ -15,6 +15,7 @@ Letters: B batch, L query tokens, S key tokens, H heads, K head dim.
 from __future__ import annotations
 
 import functools
+import logging
 from collections.abc import Sequence
 
 import numpy as np
@@ -88,9 +89,29 @@ def group_plan(q_layout: Layout, k_layout: Layout):
   return tuple(plan)
 
 
-def sdpa(q_BLHK, k_BSHK, v_BSHK, mask=None, implementation: str | None = None):
-  return jax.nn.dot_product_attention(q_BLHK, k_BSHK, v_BSHK, mask=mask,
-                                      implementation=implementation)
+_FALLBACKS: set = set()
+
+
+def sdpa(q_BLHK, k_BSHK, v_BSHK, mask=None, implementation: str | None = None,
+         kv_lengths_B=None):
+  """`jax.nn.dot_product_attention`; "cudnn" falls back to XLA for shapes cuDNN rejects.
+
+  The rejection happens at trace time (e.g. odd sequence lengths), so the fallback costs
+  nothing at run time; each rejected shape is reported once.
+  """
+  kwargs = dict(mask=mask, key_value_seq_lengths=kv_lengths_B)
+  if implementation == "cudnn":
+    try:
+      return jax.nn.dot_product_attention(q_BLHK, k_BSHK, v_BSHK, implementation="cudnn", **kwargs)
+    except (ValueError, NotImplementedError, RuntimeError) as err:
+      key = (q_BLHK.shape, k_BSHK.shape, mask is not None, type(err).__name__)
+      if key not in _FALLBACKS:
+        _FALLBACKS.add(key)
+        logging.warning("cuDNN attention rejected q %s k %s (%s); using XLA", q_BLHK.shape,
+                        k_BSHK.shape, err)
+      implementation = "xla"
+  return jax.nn.dot_product_attention(q_BLHK, k_BSHK, v_BSHK, implementation=implementation,
+                                      **kwargs)
 
 
 def _take(x_BSHK: jax.Array, runs: Sequence[tuple[int, int]]) -> jax.Array:
@@ -116,14 +137,14 @@ def directed_attention(q_BLHK: jax.Array, k_BSHK: jax.Array, v_BSHK: jax.Array,
   return outs[0] if len(outs) == 1 else jnp.concatenate(outs, axis=1)
 
 
-def cross_attention(q_BLHK, k_BSHK, v_BSHK, key_mask_BS, implementation: str | None = None):
-  """Attention to a padded context; `key_mask_BS` marks real context tokens.
+def cross_attention(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B, implementation: str | None = None):
+  """Attention to a context whose first `kv_lengths_B` tokens are real (the rest padding).
 
-  The mask is materialised per query ([B, 1, L, S]): cuDNN rejects a broadcast query axis.
+  Contexts are laid out valid-first, so a length replaces a mask: cuDNN's padding-mask path,
+  no [B, 1, L, S] tensor (cuDNN rejects a key mask broadcast over queries).
   """
-  b, l, s = q_BLHK.shape[0], q_BLHK.shape[1], k_BSHK.shape[1]
-  mask = jnp.broadcast_to(key_mask_BS[:, None, None, :], (b, 1, l, s))
-  return sdpa(q_BLHK, k_BSHK, v_BSHK, mask=mask, implementation=implementation)
+  return sdpa(q_BLHK, k_BSHK, v_BSHK, implementation=implementation,
+              kv_lengths_B=kv_lengths_B.astype(jnp.int32))
 
 
 def training_layout(tokens_per_frame: int, num_future: int, horizon: int) -> Layout:

@@ -83,11 +83,11 @@ class DiTBlock(nnx.Module):
   def context_kv(self, ctx_BCD: jax.Array) -> tuple[jax.Array, jax.Array]:
     return self.cross_attn.key_value(ctx_BCD)
 
-  def finish(self, x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_mask, implementation=None):
+  def finish(self, x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_len, implementation=None):
     """Everything after the self-attention core: o-proj, cross-attention, FFN."""
     x = x_BLD + layers.gate(self.self_attn.out(o_BLHK), mod[2])
     q = self.cross_attn.query(self.norm3(x))
-    c = attention.cross_attention(q, ctx_k, ctx_v, ctx_mask, implementation)
+    c = attention.cross_attention(q, ctx_k, ctx_v, ctx_len, implementation)
     x = x + self.cross_attn.out(c).astype(jnp.float32)
     h = self.ffn.fc1(layers.adaln(x, mod[3], mod[4], self.eps))
     h = axes.constrain(layers.gelu_tanh(h), (axes.BATCH, axes.SEQ, axes.MLP))
@@ -113,10 +113,10 @@ class Stream:
   cos: jax.Array       # [L, K/2] RoPE tables
   sin: jax.Array
   ctx: jax.Array       # [B, C, D] embedded cross-attention context
-  ctx_mask: jax.Array  # [B, C] real context tokens
+  ctx_len: jax.Array   # [B] real context tokens (valid-first layout)
 
 
-jax.tree_util.register_dataclass(Stream, data_fields=["e0", "cos", "sin", "ctx", "ctx_mask"],
+jax.tree_util.register_dataclass(Stream, data_fields=["e0", "cos", "sin", "ctx", "ctx_len"],
                                  meta_fields=[])
 
 
@@ -131,9 +131,9 @@ def mot_block(block: MoTBlock, x_v, x_a, video: Stream, action: Stream, layout: 
       layout, layout, cfg.attention_kernel, cfg.attention_impl)
   lv = x_v.shape[1]
   ck, cv = block.video.context_kv(video.ctx)
-  x_v = block.video.finish(x_v, o[:, :lv], mod_v, ck, cv, video.ctx_mask, cfg.attention_impl)
+  x_v = block.video.finish(x_v, o[:, :lv], mod_v, ck, cv, video.ctx_len, cfg.attention_impl)
   ck, cv = block.action.context_kv(action.ctx)
-  x_a = block.action.finish(x_a, o[:, lv:], mod_a, ck, cv, action.ctx_mask, cfg.attention_impl)
+  x_a = block.action.finish(x_a, o[:, lv:], mod_a, ck, cv, action.ctx_len, cfg.attention_impl)
   return x_v, x_a
 
 
@@ -144,7 +144,7 @@ def video_block(block: DiTBlock, x_v, video: Stream, layout: attention.Layout, c
   o = attention.directed_attention(q, k, v, layout, layout, cfg.attention_kernel,
                                    cfg.attention_impl)
   ck, cv = block.context_kv(video.ctx)
-  return block.finish(x_v, o, mod, ck, cv, video.ctx_mask, cfg.attention_impl), (k, v), (ck, cv)
+  return block.finish(x_v, o, mod, ck, cv, video.ctx_len, cfg.attention_impl), (k, v), (ck, cv)
 
 
 def action_block(block: DiTBlock, x_a, action: Stream, cache_kv, ctx_kv, cfg: ModelConfig):
@@ -157,4 +157,4 @@ def action_block(block: DiTBlock, x_a, action: Stream, cache_kv, ctx_kv, cfg: Mo
   k_layout = attention.prefill_layout(cfg.tokens_per_frame) + q_layout
   o = attention.directed_attention(q, keys, values, q_layout, k_layout, cfg.attention_kernel,
                                    cfg.attention_impl)
-  return block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_mask, cfg.attention_impl)
+  return block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, cfg.attention_impl)

@@ -109,7 +109,10 @@ class WorldActionModel(nnx.Module):
     return self.patch_embedding(patchify(z_BThwC, cfg.patch)).astype(jnp.float32)
 
   def video_context(self, obs: Mapping[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
-    """[T5 tokens; proprio token] padded to a multiple of 64; the 512 T5 slots unmasked."""
+    """[T5 tokens; proprio token] padded to a multiple of 64, and its valid length (513).
+
+    The 512 T5 slots stay unmasked, zero-padded prompt positions included, as in Wan.
+    """
     cfg = self.config
     t5 = obs["t5_embedding"]
     if t5.shape[1:] != (cfg.t5_len, cfg.text_dim):
@@ -117,10 +120,14 @@ class WorldActionModel(nnx.Module):
                        f"{cfg.text_dim}] (zero-padded to t5_len, as Wan does)")
     ctx = jnp.concatenate([self.text_embedding(t5).astype(jnp.float32),
                            self.video_state(obs["state"])[:, None].astype(jnp.float32)], 1)
-    return _pad_context(ctx, jnp.ones(ctx.shape[:2], bool), cfg.video_ctx_len)
+    return _pad_context(ctx, cfg.video_ctx_len), jnp.full(ctx.shape[:1], ctx.shape[1], jnp.int32)
 
   def action_context(self, obs: Mapping[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
-    """[VLM tokens padded to vlm_len (key-masked); proprio token] padded to a multiple of 64."""
+    """[proprio token; valid VLM tokens; padding] (multiple of 64) and its valid length.
+
+    Cross-attention has no positions, so gathering the valid VLM tokens to the front is
+    exact; it turns any key mask into a length (C^a = [H^VLM; e^a] as a set).
+    """
     cfg = self.config
     vlm, mask = obs["vlm_context"], obs["vlm_mask"].astype(bool)
     if vlm.shape[1] > cfg.vlm_len:
@@ -129,11 +136,13 @@ class WorldActionModel(nnx.Module):
     if vlm.shape[2] != cfg.vlm_dim or mask.shape != vlm.shape[:2]:
       raise ValueError(f"vlm_context {vlm.shape} / vlm_mask {mask.shape} do not match "
                        f"[B, <= {cfg.vlm_len}, {cfg.vlm_dim}] / [B, n]")
-    vlm, mask = _pad_context(vlm, mask, cfg.vlm_len)
-    ctx = self.vlm_embedding(vlm).astype(jnp.float32) * mask[..., None]
-    ctx = jnp.concatenate([ctx, self.action_state(obs["state"])[:, None].astype(jnp.float32)], 1)
-    mask = jnp.concatenate([mask, jnp.ones((mask.shape[0], 1), bool)], 1)
-    return _pad_context(ctx, mask, cfg.action_ctx_len)
+    order = jnp.argsort(~mask, axis=1, stable=True)  # valid tokens first, in order
+    vlm = jnp.take_along_axis(vlm, order[..., None], axis=1)
+    n_valid = jnp.sum(mask, axis=1, dtype=jnp.int32)
+    keep = jnp.arange(vlm.shape[1])[None] < n_valid[:, None]
+    ctx = self.vlm_embedding(vlm).astype(jnp.float32) * keep[..., None]
+    ctx = jnp.concatenate([self.action_state(obs["state"])[:, None].astype(jnp.float32), ctx], 1)
+    return _pad_context(ctx, cfg.action_ctx_len), 1 + n_valid
 
   def action_tokens(self, actions_BTA: jax.Array, mask_BTA: jax.Array) -> jax.Array:
     m = mask_BTA.astype(jnp.float32)
@@ -143,15 +152,15 @@ class WorldActionModel(nnx.Module):
     e, e0 = self.time_embedding(sigma_BT)
     cos, sin = rope.tables(rope.frame_positions(self.config, frames), self.config.head_dim,
                            self.config.rope_theta)
-    ctx, mask = self.video_context(obs)
-    return blocks.Stream(e0, cos, sin, ctx, mask), e
+    ctx, length = self.video_context(obs)
+    return blocks.Stream(e0, cos, sin, ctx, length), e
 
   def action_stream(self, obs, sigma_BT: jax.Array) -> tuple[blocks.Stream, jax.Array]:
     e, e0 = self.action_time(sigma_BT)
     cos, sin = rope.tables(rope.action_positions(self.config), self.config.head_dim,
                            self.config.rope_theta)
-    ctx, mask = self.action_context(obs)
-    return blocks.Stream(e0, cos, sin, ctx, mask), e
+    ctx, length = self.action_context(obs)
+    return blocks.Stream(e0, cos, sin, ctx, length), e
 
   # ---- training path -------------------------------------------------------------------
   def __call__(self, obs: Mapping[str, jax.Array], future_BFhwC: jax.Array,
@@ -228,7 +237,7 @@ class WorldActionModel(nnx.Module):
     x_v = jnp.concatenate([self.embed_frames(obs["observed_latents"]),
                            jnp.broadcast_to(self.imprint_tokens[...], (b, p, cfg.video_dim))], 1)
     video, _ = self.video_stream(obs, jnp.zeros((b, 4)), [0, 1, 2, 2])
-    ctx_a, ctx_mask_a = self.action_context(obs)
+    ctx_a, ctx_len_a = self.action_context(obs)
     layout = attention.prefill_layout(p)
     graphdef, params = nnx.split(self.blocks)
 
@@ -240,7 +249,7 @@ class WorldActionModel(nnx.Module):
     _, (kv, ctx_kv, video_ctx_kv) = jax.lax.scan(body, x_v, params)
     return {"k": kv[0], "v": kv[1], "ctx_k": ctx_kv[0], "ctx_v": ctx_kv[1],
             "video_ctx_k": video_ctx_kv[0], "video_ctx_v": video_ctx_kv[1],
-            "ctx_mask": ctx_mask_a, "action_mask": obs["action_mask"].astype(bool),
+            "ctx_len": ctx_len_a, "action_mask": obs["action_mask"].astype(bool),
             "state": obs["state"]}
 
   def action_velocity(self, cache: Mapping[str, jax.Array], actions_BTA: jax.Array,
@@ -249,7 +258,7 @@ class WorldActionModel(nnx.Module):
     cfg = self.config
     e, e0 = self.action_time(sigma_BT)
     cos, sin = rope.tables(rope.action_positions(cfg), cfg.head_dim, cfg.rope_theta)
-    stream = blocks.Stream(e0, cos, sin, None, cache["ctx_mask"])
+    stream = blocks.Stream(e0, cos, sin, None, cache["ctx_len"])
     x_a = self.action_tokens(actions_BTA, cache["action_mask"])
     graphdef, params = nnx.split(self.blocks.action)
 
@@ -261,12 +270,11 @@ class WorldActionModel(nnx.Module):
     return self.action_head(x_a, e)
 
 
-def _pad_context(ctx_BCD: jax.Array, mask_BC: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
+def _pad_context(ctx_BCD: jax.Array, n: int) -> jax.Array:
   pad = n - ctx_BCD.shape[1]
   if pad < 0:
     raise ValueError(f"context of {ctx_BCD.shape[1]} tokens exceeds its padded length {n}")
-  return (jnp.pad(ctx_BCD, ((0, 0), (0, pad), (0, 0))),
-          jnp.pad(mask_BC, ((0, 0), (0, pad)), constant_values=False))
+  return jnp.pad(ctx_BCD, ((0, 0), (0, pad), (0, 0)))
 
 
 def init(cfg: ModelConfig, seed: int = 0) -> WorldActionModel:
