@@ -270,6 +270,31 @@ class WorldActionModel(nnx.Module):
     return self.action_head(x_a, e)
 
 
+def wan_forward(model: WorldActionModel, latents_BThwC: jax.Array, sigma_BT: jax.Array,
+                t5_BSD: jax.Array) -> jax.Array:
+  """The video expert alone as plain Wan2.2-TI2V: full attention over all frames, T5 context.
+
+  Proves the expert is Wan (parity with diffusers' `WanTransformer3DModel`) and serves as a
+  video generator. sigma is per latent frame (TI2V's per-token timesteps, constant per frame).
+  """
+  cfg = model.config
+  b, t = latents_BThwC.shape[:2]
+  x = model.embed_frames(latents_BThwC)
+  e, e0 = model.time_embedding(sigma_BT)
+  cos, sin = rope.tables(rope.frame_positions(cfg, range(t)), cfg.head_dim, cfg.rope_theta)
+  ctx = model.text_embedding(t5_BSD).astype(jnp.float32)
+  stream = blocks.Stream(e0, cos, sin, ctx, jnp.full((b,), ctx.shape[1], jnp.int32))
+  layout = ((attention.FUTURE, x.shape[1]),)  # F attends F: unmasked
+  graphdef, params = nnx.split(model.blocks.video)
+
+  def body(x, p):
+    return blocks.video_block(nnx.merge(graphdef, p), x, stream, layout, cfg)[0], None
+
+  x, _ = jax.lax.scan(body, x, params)
+  out = model.head(x, e)
+  return unpatchify(out, t, cfg.latent_height, cfg.latent_width, cfg.patch)
+
+
 def _pad_context(ctx_BCD: jax.Array, n: int) -> jax.Array:
   pad = n - ctx_BCD.shape[1]
   if pad < 0:
