@@ -1,0 +1,111 @@
+"""JAX parameters <-> the PyTorch reference's state dict; export directories.
+
+An export directory holds `model.safetensors` (the PyTorch reference's state dict, fp32),
+`config.json` (the ModelConfig fields) and, when given, `normalization.json` (the
+per-embodiment statistics that travel with a checkpoint). `load_torch(dir)` rebuilds the
+reference model and loads it strictly; `video_expert.safetensors` (diffusers naming) loads
+into `WanTransformer3DModel`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+import numpy as np
+import jax.numpy as jnp
+from flax import nnx
+
+from wam_jax import wan_weights
+from wam_jax.configs import ModelConfig
+
+
+def _torch_name(path: tuple) -> tuple[str, bool]:
+  """Our param path -> (torch key, transpose?)."""
+  names = [str(p) for p in path]
+  leaf = names[-1]
+  if leaf == "kernel":
+    names[-1] = "weight"
+  elif leaf == "scale":  # RMSNorm / affine LayerNorm scale
+    names[-1] = "weight"
+  return ".".join(names), leaf == "kernel"
+
+
+def torch_state_dict(model) -> dict[str, np.ndarray]:
+  """The PyTorch reference's state dict for `model` (stacked blocks split per layer)."""
+  out = {}
+  for path, var in nnx.to_flat_state(nnx.state(model, nnx.Param)):
+    w = np.asarray(var.get_value(), np.float32)
+    if path[0] == "blocks":
+      for i in range(w.shape[0]):
+        key, t = _torch_name(("blocks", i) + tuple(path[1:]))
+        out[key] = np.ascontiguousarray(w[i].T if t else w[i])
+    else:
+      key, t = _torch_name(path)
+      out[key] = np.ascontiguousarray(w.T if t else w)
+  return out
+
+
+def load_torch_state_dict(model, source) -> None:
+  """Strict inverse of `torch_state_dict`: fills `model` in place."""
+  state = nnx.state(model, nnx.Param)
+  flat = list(nnx.to_flat_state(state))
+  expected, problems = set(), []
+  for path, var in flat:
+    value = np.empty(var.get_value().shape, np.float32)
+    items = ([(i, ("blocks", i) + tuple(path[1:])) for i in range(value.shape[0])]
+             if path[0] == "blocks" else [(None, path)])
+    for i, p in items:
+      key, t = _torch_name(p)
+      expected.add(key)
+      if key not in source:
+        problems.append(f"missing {key}")
+        continue
+      w = np.asarray(source[key], np.float32)
+      w = w.T if t else w
+      want = value.shape[1:] if i is not None else value.shape
+      if w.shape != want:
+        problems.append(f"shape of {key}: {w.shape}, expected {want}")
+      elif i is None:
+        value[...] = w
+      else:
+        value[i] = w
+    var.set_value(jnp.asarray(value))
+  problems += [f"unexpected {k}" for k in sorted(set(source) - expected)]
+  if problems:
+    raise ValueError("PyTorch state dict -> wam_jax: " + "; ".join(problems))
+  nnx.update(model, state)
+
+
+def export(model, out_dir: str, normalization: dict | None = None) -> str:
+  from safetensors.numpy import save_file
+  os.makedirs(out_dir, exist_ok=True)
+  save_file(torch_state_dict(model), os.path.join(out_dir, "model.safetensors"))
+  save_file(wan_weights.export_video_expert(model, "diffusers"),
+            os.path.join(out_dir, "video_expert.safetensors"))
+  with open(os.path.join(out_dir, "config.json"), "w") as f:
+    json.dump(dataclasses.asdict(model.config), f, indent=1)
+  if normalization is not None:
+    with open(os.path.join(out_dir, "normalization.json"), "w") as f:
+      json.dump(normalization, f, indent=1)
+  return out_dir
+
+
+def load_config(out_dir: str) -> ModelConfig:
+  with open(os.path.join(out_dir, "config.json")) as f:
+    fields = json.load(f)
+  known = {f.name for f in dataclasses.fields(ModelConfig)}
+  return ModelConfig(**{k: v for k, v in fields.items() if k in known})
+
+
+def load_torch(out_dir: str):
+  """The PyTorch reference model of an export, loaded strictly (eval mode)."""
+  import torch
+  from safetensors.torch import load_file
+  from checkpoints.torch_model import WorldActionModel as TorchWAM
+  with open(os.path.join(out_dir, "config.json")) as f:
+    config = json.load(f)
+  model = TorchWAM(config)
+  model.load_state_dict(load_file(os.path.join(out_dir, "model.safetensors")), strict=True)
+  return model.eval().to(torch.float32)
