@@ -116,6 +116,10 @@ class SafetensorsDir:
     h, k = self._where[key]
     return np.asarray(h.get_tensor(k).astype(np.float32))
 
+  def shape(self, key: str) -> tuple[int, ...]:
+    h, k = self._where[key]
+    return tuple(h.get_slice(k).get_shape())
+
 
 def _get(tree, path):
   for p in path:
@@ -126,36 +130,45 @@ def _get(tree, path):
 def load_video_expert(model, source: Mapping[str, np.ndarray], naming: str | None = None):
   """Fill the video expert of `model` (in place) from a Wan2.2 state dict; returns model.
 
-  `source` maps keys to arrays (a dict, or `SafetensorsDir`). Raises one error listing every
-  missing, unexpected and misshapen tensor.
+  `source` maps keys to arrays (a dict, or `SafetensorsDir`). Parameters are filled one at a
+  time (all layers of one stacked tensor, then the next), so at most one target parameter
+  sits on the host beside the model. Raises one error listing every missing, unexpected and
+  misshapen tensor, before anything is written.
   """
   cfg = model.config
   naming = naming or detect_naming(source.keys())
   mapping = key_map(cfg.num_layers, naming)
   state = nnx.state(model, nnx.Param)
-  missing = sorted(set(mapping) - set(source.keys()))
-  unexpected = sorted(set(source.keys()) - set(mapping))
-  problems = [f"missing {k}" for k in missing] + [f"unexpected {k}" for k in unexpected]
-  host: dict[tuple, np.ndarray] = {}
+  keys = set(source.keys())
+  problems = [f"missing {k}" for k in sorted(set(mapping) - keys)]
+  problems += [f"unexpected {k}" for k in sorted(keys - set(mapping))]
+  by_path: dict[tuple, list] = {}
   for key, (path, layer, kind) in mapping.items():
-    if key in missing:
-      continue
-    var = _get(state, path)
-    target = host.setdefault(path, np.empty(var.get_value().shape, np.float32))
-    w = to_ours(kind, source[key])
-    want = target.shape[1:] if layer is not None else target.shape
-    if w.shape != want:
-      problems.append(f"shape of {key}: {tuple(w.shape)} -> ours {tuple(want)}")
-      continue
-    if layer is None:
-      target[...] = w
-    else:
-      target[layer] = w
+    by_path.setdefault(path, []).append((key, layer, kind))
+  if hasattr(source, "shape"):  # shapes without reading (SafetensorsDir)
+    shape_of = source.shape
+  else:
+    shape_of = lambda k: np.shape(source[k])
+  for path, entries in by_path.items():
+    full = _get(state, path).get_value().shape
+    for key, layer, kind in entries:
+      if key in keys:
+        got = to_ours(kind, np.empty(shape_of(key), np.float32)).shape
+        want = full[1:] if layer is not None else full
+        if got != want:
+          problems.append(f"shape of {key}: {tuple(shape_of(key))} -> ours {tuple(want)}")
   if problems:
     raise ValueError(f"Wan2.2 ({naming}) -> wam_jax video expert: " + "; ".join(problems))
-  for path, value in host.items():
+  for path, entries in by_path.items():
     var = _get(state, path)
+    value = np.empty(var.get_value().shape, np.float32)
+    for key, layer, kind in entries:
+      if layer is None:
+        value[...] = to_ours(kind, source[key])
+      else:
+        value[layer] = to_ours(kind, source[key])
     var.set_value(jax.numpy.asarray(value, var.get_value().dtype))
+    del value
   nnx.update(model, state)
   return model
 
