@@ -32,18 +32,32 @@ def _torch_name(path: tuple) -> tuple[str, bool]:
   return ".".join(names), leaf == "kernel"
 
 
+def _torch_entries(model):
+  """(torch key, transpose?, variable, layer or None) for every parameter of `model`."""
+  for path, var in nnx.to_flat_state(nnx.state(model, nnx.Param)):
+    if path[0] == "blocks":
+      for i in range(var.get_value().shape[0]):
+        yield (*_torch_name(("blocks", i) + tuple(path[1:])), var, i)
+    else:
+      yield (*_torch_name(path), var, None)
+
+
+def torch_shapes(model) -> dict[str, tuple[int, ...]]:
+  """Shapes of the PyTorch state dict; works on an `nnx.eval_shape` model (no allocation)."""
+  out = {}
+  for key, t, var, layer in _torch_entries(model):
+    shape = tuple(var.get_value().shape[1:] if layer is not None else var.get_value().shape)
+    out[key] = shape[::-1] if t else shape
+  return out
+
+
 def torch_state_dict(model) -> dict[str, np.ndarray]:
   """The PyTorch reference's state dict for `model` (stacked blocks split per layer)."""
   out = {}
-  for path, var in nnx.to_flat_state(nnx.state(model, nnx.Param)):
+  for key, t, var, layer in _torch_entries(model):
     w = np.asarray(var.get_value(), np.float32)
-    if path[0] == "blocks":
-      for i in range(w.shape[0]):
-        key, t = _torch_name(("blocks", i) + tuple(path[1:]))
-        out[key] = np.ascontiguousarray(w[i].T if t else w[i])
-    else:
-      key, t = _torch_name(path)
-      out[key] = np.ascontiguousarray(w.T if t else w)
+    w = w if layer is None else w[layer]
+    out[key] = np.ascontiguousarray(w.T if t else w)
   return out
 
 

@@ -85,3 +85,16 @@ def test_video_expert_export_loads_into_diffusers(exported, tiny_cfg):
       out_channels=tiny_cfg.latent_channels, text_dim=tiny_cfg.text_dim, freq_dim=tiny_cfg.freq_dim,
       ffn_dim=tiny_cfg.video_ffn_dim, num_layers=tiny_cfg.num_layers)
   ref.load_state_dict(load_file(f"{out}/video_expert.safetensors"), strict=True)
+
+
+def test_mapping_covers_wam5b_at_shape_level():
+  import dataclasses
+  from checkpoints.torch_model import WorldActionModel as TorchWAM
+  from wam_jax import configs
+  cfg = configs.get("wam-5b")
+  ours = export.torch_shapes(nnx.eval_shape(lambda: WorldActionModel(cfg, rngs=nnx.Rngs(0))))
+  with torch.device("meta"):
+    ref = TorchWAM(dataclasses.asdict(cfg))
+  want = {k: tuple(v.shape) for k, v in ref.state_dict().items()}
+  assert ours == want
+  assert sum(int(np.prod(s)) for s in want.values()) == 5_810_421_926
