@@ -1,5 +1,4 @@
 import numpy as np
-import jax
 import jax.numpy as jnp
 
 from wam_jax import configs, rope

@@ -1,6 +1,5 @@
 """Video expert == Wan2.2-TI2V DiT: weight import/export and parity with diffusers (fp32, CPU)."""
 
-import dataclasses
 
 import numpy as np
 import jax

@@ -8,7 +8,6 @@ traced, so replanning with a different prefix never recompiles.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Mapping
 
 import jax

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-import numpy as np
 import jax
 import jax.numpy as jnp
 from flax import nnx, struct

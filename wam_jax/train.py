@@ -17,7 +17,7 @@ import optax
 from flax import nnx, struct
 
 from wam_jax import losses
-from wam_jax.configs import LossConfig, ModelConfig, OptimConfig
+from wam_jax.configs import LossConfig, OptimConfig
 from wam_jax.model import WorldActionModel
 
 

@@ -57,9 +57,9 @@ def relative_buckets(length: int, num_buckets: int, max_distance: int) -> np.nda
   out = (rel > 0).astype(np.int64) * half
   rel = np.abs(rel)
   max_exact = half // 2
-  with np.errstate(divide="ignore"):
-    log_ratio = (np.log(rel.astype(np.float32) / np.float32(max_exact))
-                 / np.float32(math.log(max_distance / max_exact)))
+  # rel = 0 takes the exact branch below; clamp it so the unused log stays finite.
+  log_ratio = (np.log(np.maximum(rel, 1).astype(np.float32) / np.float32(max_exact))
+               / np.float32(math.log(max_distance / max_exact)))
   large = max_exact + (log_ratio * np.float32(half - max_exact)).astype(np.int64)
   large = np.minimum(large, half - 1)
   return out + np.where(rel < max_exact, rel, large)
