@@ -1,0 +1,58 @@
+"""Run in its own process (fake CPU devices must be set before JAX starts): single-device vs
+sharded train steps on fsdp x tensor and data x fsdp meshes. Prints one JSON line."""
+
+import os
+import sys
+
+os.environ["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count={sys.argv[1]} "
+                           "--xla_backend_optimization_level=0")
+os.environ["JAX_PLATFORMS"] = "cpu"
+
+import json  # noqa: E402
+
+import numpy as np  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from flax import nnx  # noqa: E402
+
+from sharding import mesh as mesh_lib, partition  # noqa: E402
+from wam_jax import configs, train  # noqa: E402
+from wam_jax.batch import example_batch  # noqa: E402
+from wam_jax.model import WorldActionModel  # noqa: E402
+
+STEPS = 2
+cfg = configs.get("tiny")
+loss_cfg = configs.LossConfig(fourd_weight=0.1)
+optim = configs.OptimConfig(learning_rate=1e-3, total_steps=10)
+batch = jax.tree.map(jnp.asarray, example_batch(cfg, 4, seed=0))
+
+
+def fresh():
+  return train.create_train_state(WorldActionModel(cfg, rngs=nnx.Rngs(0)), optim)
+
+
+def run(step, state, b):
+  losses = []
+  for i in range(STEPS):
+    state, m = step(state, b, jax.random.key(i))
+    losses.append(float(jax.block_until_ready(m["loss/total"])))  # block: CPU collectives
+  return state, losses
+
+
+ref_state, ref_losses = run(train.jit_train_step(loss_cfg), fresh(), batch)
+ref_params = [np.asarray(x) for x in jax.tree.leaves(ref_state.params)]
+out = {"single": ref_losses}
+for shape in ((1, 2, 2), (2, 2, 1)):
+  mesh = mesh_lib.make_mesh(*shape)
+  state = fresh()
+  step, state_sh, batch_sh = partition.jit_train_step(state, batch, mesh, loss_cfg=loss_cfg)
+  state, losses = run(step, partition.shard(state, state_sh), partition.shard(batch, batch_sh))
+  got = [np.asarray(x) for x in jax.tree.leaves(state.params)]
+  # Absolute error: parameters with no true gradient (key biases: softmax ignores them) move
+  # by Adam-normalised rounding noise, so a relative error there means nothing.
+  err = max(float(np.max(np.abs(a - b))) for a, b in zip(got, ref_params))
+  kernel = state.params["blocks"]["video"]["ffn"]["fc1"]["kernel"].get_value()
+  out[str(shape)] = {"losses": losses, "param_max_abs_err": err, "fc1_spec": str(kernel.sharding.spec),
+                     "fc1_shard": list(kernel.addressable_shards[0].data.shape),
+                     "fc1_shape": list(kernel.shape)}
+print(json.dumps(out))
