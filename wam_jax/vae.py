@@ -368,10 +368,13 @@ class WanVAE(nnx.Module):
 
 
 def _torch_key(path: tuple) -> str:
+  """Our parameter path -> diffusers key (`kernel` is `weight`; resample convs sit at `.1`)."""
   names = [str(p) for p in path]
   if names[-1] == "kernel":
     names[-1] = "weight"
-  return ".".join(names).replace(".resample.", ".resample.1.") if "resample" in names and names[-2] == "resample" else ".".join(names)
+  if len(names) >= 2 and names[-2] == "resample":
+    names.insert(-1, "1")
+  return ".".join(names)
 
 
 def _to_ours(w: np.ndarray, name: str) -> np.ndarray:
@@ -387,11 +390,7 @@ def _to_ours(w: np.ndarray, name: str) -> np.ndarray:
 def load_diffusers(model: WanVAE, source) -> WanVAE:
   """Strictly fill `model` from a diffusers `AutoencoderKLWan` state dict (Wan2.2 config)."""
   state = nnx.state(model, nnx.Param)
-  flat = {tuple(getattr(k, "key", getattr(k, "name", k)) for k in path[:-1] if not
-                (hasattr(k, "name") and k.name == "value")): var
-          for path, var in jax.tree_util.tree_flatten_with_path(
-              state, is_leaf=lambda x: isinstance(x, nnx.Variable))[0]
-          for path in [path + (None,)]}
+  flat = dict(nnx.to_flat_state(state))
   wanted = {_torch_key(p): p for p in flat}
   keys = set(source.keys())
   problems = [f"missing {k}" for k in sorted(set(wanted) - keys)]
