@@ -14,10 +14,9 @@ import json
 import os
 
 import numpy as np
-import jax.numpy as jnp
 from flax import nnx
 
-from wam_jax import wan_weights
+from wam_jax import param_io, wan_weights
 from wam_jax.configs import ModelConfig
 
 
@@ -63,33 +62,13 @@ def torch_state_dict(model) -> dict[str, np.ndarray]:
 
 def load_torch_state_dict(model, source) -> None:
   """Strict inverse of `torch_state_dict`: fills `model` in place."""
-  state = nnx.state(model, nnx.Param)
-  flat = list(nnx.to_flat_state(state))
-  expected, problems = set(), []
-  for path, var in flat:
-    value = np.empty(var.get_value().shape, np.float32)
-    items = ([(i, ("blocks", i) + tuple(path[1:])) for i in range(value.shape[0])]
-             if path[0] == "blocks" else [(None, path)])
-    for i, p in items:
-      key, t = _torch_name(p)
-      expected.add(key)
-      if key not in source:
-        problems.append(f"missing {key}")
-        continue
-      w = np.asarray(source[key], np.float32)
-      w = w.T if t else w
-      want = value.shape[1:] if i is not None else value.shape
-      if w.shape != want:
-        problems.append(f"shape of {key}: {w.shape}, expected {want}")
-      elif i is None:
-        value[...] = w
-      else:
-        value[i] = w
-    var.set_value(jnp.asarray(value))
-  problems += [f"unexpected {k}" for k in sorted(set(source) - expected)]
-  if problems:
-    raise ValueError("PyTorch state dict -> wam_jax: " + "; ".join(problems))
-  nnx.update(model, state)
+  mapping = {}
+  for path, var in nnx.to_flat_state(nnx.state(model, nnx.Param)):
+    layers = range(var.get_value().shape[0]) if path[0] == "blocks" else [None]
+    for i in layers:
+      key, t = _torch_name(tuple(path) if i is None else ("blocks", i) + tuple(path[1:]))
+      mapping[key] = (tuple(path), i, np.transpose if t else (lambda w: w))
+  param_io.fill_params(model, mapping, source, "PyTorch state dict -> wam_jax")
 
 
 def export(model, out_dir: str, normalization: dict | None = None) -> str:

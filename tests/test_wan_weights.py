@@ -11,7 +11,7 @@ torch = pytest.importorskip("torch", reason="parity tests need the [torch] extra
 diffusers = pytest.importorskip("diffusers", reason="parity tests need the [torch] extra")
 
 from conftest import rel_err  # noqa: E402
-from wam_jax import configs, rope, wan_weights  # noqa: E402
+from wam_jax import configs, param_io, rope, wan_weights  # noqa: E402
 from wam_jax.model import WorldActionModel, wan_forward  # noqa: E402
 
 # diffusers' scripts/convert_wan_to_diffusers.py TRANSFORMER_KEYS_RENAME_DICT (official ->
@@ -74,7 +74,7 @@ def test_mapping_covers_wam5b_exactly_at_shape_level():
   assert set(shapes) == set(mapping)
   ours = nnx.state(nnx.eval_shape(lambda: WorldActionModel(cfg, rngs=nnx.Rngs(0))), nnx.Param)
   for key, (path, layer, kind) in mapping.items():
-    var = wan_weights._get(ours, path)
+    var = param_io.get_path(ours, path)
     target = var.get_value().shape[1:] if layer is not None else var.get_value().shape
     assert wan_weights.to_ours(kind, np.empty(shapes[key], np.float32)).shape == target, key
 

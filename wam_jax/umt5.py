@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from wam_jax import axes, layers
+from wam_jax import axes, layers, param_io
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,34 +156,7 @@ def hf_key_map(num_layers: int) -> dict[str, tuple[tuple, int | None, bool]]:
 
 def load_hf(model: UMT5Encoder, source: Mapping[str, np.ndarray]) -> UMT5Encoder:
   """Strictly fill `model` from a transformers state dict (`encoder.embed_tokens` aliases `shared`)."""
-  mapping = hf_key_map(model.config.num_layers)
-  source_keys = set(source.keys()) - {"encoder.embed_tokens.weight"}
-  problems = [f"missing {k}" for k in sorted(set(mapping) - source_keys)]
-  problems += [f"unexpected {k}" for k in sorted(source_keys - set(mapping))]
-  state = nnx.state(model, nnx.Param)
-  host: dict[tuple, np.ndarray] = {}
-  for key, (path, layer, transpose) in mapping.items():
-    if key not in source_keys:
-      continue
-    var = state
-    for k in path:
-      var = var[k]
-    target = host.setdefault(path, np.empty(var.get_value().shape, np.float32))
-    w = np.asarray(source[key], np.float32)
-    w = w.T if transpose else w
-    want = target.shape[1:] if layer is not None else target.shape
-    if w.shape != want:
-      problems.append(f"shape of {key}: {tuple(w.shape)} -> ours {tuple(want)}")
-    elif layer is None:
-      target[...] = w
-    else:
-      target[layer] = w
-  if problems:
-    raise ValueError("UMT5 (transformers) -> wam_jax: " + "; ".join(problems))
-  for path, value in host.items():
-    var = state
-    for k in path:
-      var = var[k]
-    var.set_value(jnp.asarray(value))
-  nnx.update(model, state)
-  return model
+  mapping = {k: (path, layer, np.transpose if t else (lambda w: w))
+             for k, (path, layer, t) in hf_key_map(model.config.num_layers).items()}
+  return param_io.fill_params(model, mapping, source, "UMT5 (transformers) -> wam_jax",
+                              ignore=("encoder.embed_tokens.weight",))

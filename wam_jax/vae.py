@@ -14,13 +14,14 @@ inverts the normalisation and clamps pixels to [-1, 1].
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from wam_jax import layers
+from wam_jax import layers, param_io
 
 CACHE_T = 2
 
@@ -389,24 +390,6 @@ def _to_ours(w: np.ndarray, name: str) -> np.ndarray:
 
 def load_diffusers(model: WanVAE, source) -> WanVAE:
   """Strictly fill `model` from a diffusers `AutoencoderKLWan` state dict (Wan2.2 config)."""
-  state = nnx.state(model, nnx.Param)
-  flat = dict(nnx.to_flat_state(state))
-  wanted = {_torch_key(p): p for p in flat}
-  keys = set(source.keys())
-  problems = [f"missing {k}" for k in sorted(set(wanted) - keys)]
-  problems += [f"unexpected {k}" for k in sorted(keys - set(wanted))]
-  values = {}
-  for key, path in wanted.items():
-    if key not in keys:
-      continue
-    w = _to_ours(np.asarray(source[key], np.float32), str(path[-1]))
-    shape = flat[path].get_value().shape
-    if w.shape != shape:
-      problems.append(f"shape of {key}: {w.shape} -> ours {shape}")
-    values[path] = w
-  if problems:
-    raise ValueError("AutoencoderKLWan (diffusers) -> wam_jax VAE: " + "; ".join(problems))
-  for path, w in values.items():
-    flat[path].set_value(jnp.asarray(w))
-  nnx.update(model, state)
-  return model
+  mapping = {_torch_key(path): (tuple(path), None, functools.partial(_to_ours, name=str(path[-1])))
+             for path, _ in nnx.to_flat_state(nnx.state(model, nnx.Param))}
+  return param_io.fill_params(model, mapping, source, "AutoencoderKLWan (diffusers) -> wam_jax VAE")

@@ -8,13 +8,15 @@ preallocated host arrays, so a 5B checkpoint never exists twice in memory.
 
 from __future__ import annotations
 
+import functools
 import glob
 import os
 from collections.abc import Iterable, Mapping
 
 import numpy as np
-import jax
 from flax import nnx
+
+from wam_jax import param_io
 
 # Per-block source suffix -> path under blocks.video (official, diffusers).
 _BLOCK = [
@@ -121,56 +123,16 @@ class SafetensorsDir:
     return tuple(h.get_slice(k).get_shape())
 
 
-def _get(tree, path):
-  for p in path:
-    tree = tree[p]
-  return tree
-
-
 def load_video_expert(model, source: Mapping[str, np.ndarray], naming: str | None = None):
   """Fill the video expert of `model` (in place) from a Wan2.2 state dict; returns model.
 
-  `source` maps keys to arrays (a dict, or `SafetensorsDir`). Parameters are filled one at a
-  time (all layers of one stacked tensor, then the next), so at most one target parameter
-  sits on the host beside the model. Raises one error listing every missing, unexpected and
-  misshapen tensor, before anything is written.
+  `source` maps keys to arrays (a dict, or `SafetensorsDir`); strict (see `param_io`).
   """
-  cfg = model.config
   naming = naming or detect_naming(source.keys())
-  mapping = key_map(cfg.num_layers, naming)
-  state = nnx.state(model, nnx.Param)
-  keys = set(source.keys())
-  problems = [f"missing {k}" for k in sorted(set(mapping) - keys)]
-  problems += [f"unexpected {k}" for k in sorted(keys - set(mapping))]
-  by_path: dict[tuple, list] = {}
-  for key, (path, layer, kind) in mapping.items():
-    by_path.setdefault(path, []).append((key, layer, kind))
-  if hasattr(source, "shape"):  # shapes without reading (SafetensorsDir)
-    shape_of = source.shape
-  else:
-    shape_of = lambda k: np.shape(source[k])
-  for path, entries in by_path.items():
-    full = _get(state, path).get_value().shape
-    for key, layer, kind in entries:
-      if key in keys:
-        got = to_ours(kind, np.empty(shape_of(key), np.float32)).shape
-        want = full[1:] if layer is not None else full
-        if got != want:
-          problems.append(f"shape of {key}: {tuple(shape_of(key))} -> ours {tuple(want)}")
-  if problems:
-    raise ValueError(f"Wan2.2 ({naming}) -> wam_jax video expert: " + "; ".join(problems))
-  for path, entries in by_path.items():
-    var = _get(state, path)
-    value = np.empty(var.get_value().shape, np.float32)
-    for key, layer, kind in entries:
-      if layer is None:
-        value[...] = to_ours(kind, source[key])
-      else:
-        value[layer] = to_ours(kind, source[key])
-    var.set_value(jax.numpy.asarray(value, var.get_value().dtype))
-    del value
-  nnx.update(model, state)
-  return model
+  mapping = {k: (path, layer, functools.partial(to_ours, kind))
+             for k, (path, layer, kind) in key_map(model.config.num_layers, naming).items()}
+  return param_io.fill_params(model, mapping, source,
+                              f"Wan2.2 ({naming}) -> wam_jax video expert")
 
 
 def export_video_expert(model, naming: str = "diffusers") -> dict[str, np.ndarray]:
@@ -179,7 +141,7 @@ def export_video_expert(model, naming: str = "diffusers") -> dict[str, np.ndarra
   state = nnx.state(model, nnx.Param)
   out = {}
   for key, (path, layer, kind) in key_map(cfg.num_layers, naming).items():
-    w = np.asarray(_get(state, path).get_value(), np.float32)
+    w = np.asarray(param_io.get_path(state, path).get_value(), np.float32)
     out[key] = np.ascontiguousarray(to_torch_layout(kind, w if layer is None else w[layer],
                                                     cfg.latent_channels))
   return out
