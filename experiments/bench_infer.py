@@ -22,7 +22,7 @@ from experiments import benchlog, flops
 from wam_jax import configs, inference
 from wam_jax.batch import example_batch, observation
 from wam_jax.model import WorldActionModel
-from wam_jax.params import component_of
+from wam_jax.params import count_params
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,11 +63,8 @@ def main(a: Args) -> dict:
     y = one_c(params, c, jax.random.key(i)); jax.block_until_ready(y); t3 = time.perf_counter()
     if i >= 5:
       t_pre.append(t1 - t0); t_samp.append(t2 - t1); t_one.append(t3 - t2); t_tot.append(t2 - t0)
-  nbytes = {"video_expert": 0, "action_expert": 0}
-  for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
-    comp = component_of(path)
-    if comp in nbytes:
-      nbytes[comp] += leaf.size * 2
+  counts = count_params(cfg)
+  nbytes = {k: 2 * counts[k] for k in ("video_expert", "action_expert")}  # bf16 weights
   pf, sf = flops.prefill_flops(cfg), flops.action_step_flops(cfg)
   floor_pre = max(nbytes["video_expert"] / a.bandwidth, pf / a.peak)
   floor_step = max(nbytes["action_expert"] / a.bandwidth, sf / a.peak)

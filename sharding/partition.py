@@ -7,7 +7,6 @@ The model's activation constraints see the same rules while the step is traced.
 
 from __future__ import annotations
 
-import functools
 
 import jax
 from flax import nnx
@@ -20,8 +19,8 @@ from wam_jax.configs import LossConfig
 
 def param_shardings(params: nnx.State, mesh: Mesh, rules=rules_lib.DEFAULT_RULES):
   """A tree like `params` (same structure, leaves NamedSharding)."""
-  variables = jax.tree.leaves(params, is_leaf=lambda x: isinstance(x, nnx.Variable))
-  specs = [axes.to_spec(rules_lib.logical_names(v), dict(rules), mesh.axis_names) for v in variables]
+  specs = jax.tree.leaves(rules_lib.param_specs(params, rules, mesh.axis_names),
+                         is_leaf=lambda x: isinstance(x, PartitionSpec))
   return jax.tree.unflatten(jax.tree.structure(params), [NamedSharding(mesh, s) for s in specs])
 
 

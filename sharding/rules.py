@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import jax
 from flax import nnx
-from jax.sharding import NamedSharding, PartitionSpec
 
 from wam_jax import axes
 
@@ -32,13 +31,7 @@ def logical_names(var: nnx.Variable) -> tuple[str | None, ...]:
 
 
 def param_specs(state: nnx.State, rules=DEFAULT_RULES, mesh_axes=("data", "fsdp", "tensor")):
-  """PartitionSpec per parameter, as a tree matching `state`."""
+  """PartitionSpec per parameter, as a tree like `state` with each Variable replaced."""
   rules = dict(rules)
   return jax.tree.map(lambda v: axes.to_spec(logical_names(v), rules, mesh_axes), state,
                       is_leaf=lambda x: isinstance(x, nnx.Variable))
-
-
-def param_shardings(state: nnx.State, mesh: jax.sharding.Mesh, rules=DEFAULT_RULES):
-  specs = param_specs(state, rules, mesh.axis_names)
-  return jax.tree.map(lambda s: NamedSharding(mesh, s), specs,
-                      is_leaf=lambda x: isinstance(x, PartitionSpec))

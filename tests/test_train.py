@@ -7,8 +7,9 @@ import pytest
 from flax import nnx
 
 from conftest import randomize_heads
-from wam_jax import configs, inference, train
-from wam_jax.batch import example_batch, observation
+from experiments import overfit
+from wam_jax import configs, train
+from wam_jax.batch import example_batch
 from wam_jax.model import WorldActionModel
 
 
@@ -75,27 +76,11 @@ def test_train_step_updates_donates_and_never_retraces(state_and_step, tiny_batc
 
 
 @pytest.mark.slow
-def test_tiny_model_overfits_one_batch_and_reproduces_its_chunk(tiny_cfg):
-  batch = jax.tree.map(jnp.asarray, example_batch(tiny_cfg, 4, seed=0))
-  batch["source"] = jnp.zeros(4, jnp.int32)  # all robot: full action weight on every sample
-  model = WorldActionModel(tiny_cfg, rngs=nnx.Rngs(0))
-  steps = 500
-  st = train.create_train_state(model, configs.OptimConfig(learning_rate=1e-2, total_steps=steps,
-                                                           weight_decay=0.0))
-  step = train.jit_train_step(configs.LossConfig(fourd_weight=0.1))
-  losses = []
-  for i in range(steps):
-    st, m = step(st, batch, jax.random.key(i))
-    losses.append(float(m["loss/total"]))
-  first, last = np.mean(losses[:20]), np.mean(losses[-20:])
-  print(f"overfit: total loss {first:.3f} -> {last:.4f} ({first / last:.1f}x)")
-  assert first / last >= 10
-
-  model = st.model()
-  cache = inference.prefill(model, observation(batch))
-  pred = inference.sample_actions(model, cache, jax.random.key(123), num_steps=10)
-  mask = batch["action_mask"]
-  err = float(jnp.sqrt(jnp.sum(jnp.square(pred - batch["actions"]) * mask) / jnp.sum(mask)))
-  scale = float(jnp.sqrt(jnp.sum(jnp.square(batch["actions"]) * mask) / jnp.sum(mask)))
-  print(f"overfit: action-loop RMSE {err:.4f} vs chunk RMS {scale:.3f}")
-  assert err < 0.25 * scale  # measured 0.126 vs RMS 0.63 (20%) at 500 steps
+def test_tiny_model_overfits_one_batch_and_reproduces_its_chunk():
+  """The README's main job: 500 steps on one batch, then the cached action loop."""
+  r = overfit.main(overfit.Args())
+  print(f"overfit: total loss {r['loss_first']:.3f} -> {r['loss_last']:.4f} "
+        f"({r['loss_first'] / r['loss_last']:.1f}x); action-loop RMSE {r['rmse']:.4f} "
+        f"vs chunk RMS {r['rms']:.3f}")
+  assert r["loss_first"] / r["loss_last"] >= 10
+  assert r["rmse"] < 0.25 * r["rms"]  # measured 0.126 vs RMS 0.63 (20%) at 500 steps

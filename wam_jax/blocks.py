@@ -116,10 +116,6 @@ class Stream:
   ctx_len: jax.Array   # [B] real context tokens (valid-first layout)
 
 
-jax.tree_util.register_dataclass(Stream, data_fields=["e0", "cos", "sin", "ctx", "ctx_len"],
-                                 meta_fields=[])
-
-
 def mot_block(block: MoTBlock, x_v, x_a, video: Stream, action: Stream, layout: attention.Layout,
               cfg: ModelConfig):
   """Concatenate-attend-split over [video; action] under the directed mask."""

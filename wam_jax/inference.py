@@ -55,7 +55,5 @@ def sample_actions(model: WorldActionModel, cache: Mapping[str, jax.Array], rng:
                    prefix_len: int | jax.Array = 0) -> jax.Array:
   """[B, H_a, 80] normalized canonical chunk (masked dims zero)."""
   graphdef, params = nnx.split(model)
-  if prefix is None:
-    prefix = jnp.zeros(cache["action_mask"].shape, jnp.float32)
   return _sample_jit(graphdef, params, dict(cache), rng, prefix,
                      jnp.asarray(prefix_len, jnp.int32), num_steps=num_steps)

@@ -43,11 +43,10 @@ class Linear(nnx.Module):
     self.bias = param(rngs, jax.nn.initializers.zeros, (dout,), names[1:]) if bias else None
     self.dtype = dtype
 
-  def __call__(self, x: jax.Array, dtype: str | None = None) -> jax.Array:
-    dtype = dtype or self.dtype
-    y = jnp.dot(x.astype(dtype), self.kernel[...].astype(dtype))
+  def __call__(self, x: jax.Array) -> jax.Array:
+    y = jnp.dot(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
     if self.bias is not None:
-      y = y + self.bias[...].astype(dtype)
+      y = y + self.bias[...].astype(self.dtype)
     return y
 
 

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import jax
 from flax import nnx
 
+from wam_jax import configs
 from wam_jax.configs import ModelConfig
 from wam_jax.model import WorldActionModel
 
@@ -22,7 +22,8 @@ COMPONENTS = {
 
 
 def component_of(path: tuple) -> str:
-  names = [str(getattr(k, "key", getattr(k, "name", k))) for k in path]
+  """Component of a parameter path as `nnx.to_flat_state` gives it."""
+  names = [str(k) for k in path]
   key = ".".join(names[:2]) if names[0] == "blocks" else names[0]
   if key not in COMPONENTS:
     raise KeyError(f"parameter {'.'.join(names)} belongs to no component")
@@ -35,11 +36,10 @@ def count_params(cfg: ModelConfig | str) -> dict[str, int]:
   `video_expert` is exactly the Wan2.2-TI2V-5B parameter set (4,999,787,712 for wam-5b).
   """
   if isinstance(cfg, str):
-    from wam_jax import configs
     cfg = configs.get(cfg)
   abstract = nnx.eval_shape(lambda: WorldActionModel(cfg, rngs=nnx.Rngs(0)))
   counts = {c: 0 for c in dict.fromkeys(COMPONENTS.values())}
-  for path, leaf in jax.tree_util.tree_flatten_with_path(nnx.state(abstract, nnx.Param))[0]:
-    counts[component_of(path)] += leaf.size
+  for path, var in nnx.to_flat_state(nnx.state(abstract, nnx.Param)):
+    counts[component_of(path)] += var.get_value().size
   counts["total"] = sum(counts.values())
   return counts

@@ -65,27 +65,16 @@ def relative_buckets(length: int, num_buckets: int, max_distance: int) -> np.nda
   return out + np.where(rel < max_exact, rel, large)
 
 
-class RMSNorm(nnx.Module):
-  def __init__(self, dim: int, eps: float, *, rngs: nnx.Rngs):
-    self.scale = layers.param(rngs, jax.nn.initializers.ones, (dim,), (axes.EMBED,))
-    self.eps = eps
-
-  def __call__(self, x):
-    x32 = x.astype(jnp.float32)
-    x32 = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), -1, keepdims=True) + self.eps)
-    return self.scale[...] * x32
-
-
 class UMT5Layer(nnx.Module):
   def __init__(self, cfg: UMT5Config, *, rngs: nnx.Rngs):
     inner, dt = cfg.num_heads * cfg.d_kv, cfg.dtype
     lin = lambda i, o, n: layers.Linear(i, o, n, rngs=rngs, dtype=dt, bias=False)
-    self.attn_norm = RMSNorm(cfg.d_model, cfg.eps, rngs=rngs)
+    self.attn_norm = layers.RMSNorm(cfg.d_model, cfg.eps, rngs=rngs)
     self.q, self.k, self.v = (lin(cfg.d_model, inner, (axes.EMBED, axes.HEADS)) for _ in range(3))
     self.o = lin(inner, cfg.d_model, (axes.HEADS, axes.EMBED))
     self.rel_bias = layers.param(rngs, jax.nn.initializers.normal(1.0),
                                  (cfg.num_buckets, cfg.num_heads), (None, axes.HEADS))
-    self.ffn_norm = RMSNorm(cfg.d_model, cfg.eps, rngs=rngs)
+    self.ffn_norm = layers.RMSNorm(cfg.d_model, cfg.eps, rngs=rngs)
     self.wi_0 = lin(cfg.d_model, cfg.d_ff, (axes.EMBED, axes.MLP))
     self.wi_1 = lin(cfg.d_model, cfg.d_ff, (axes.EMBED, axes.MLP))
     self.wo = lin(cfg.d_ff, cfg.d_model, (axes.MLP, axes.EMBED))
@@ -112,7 +101,7 @@ class UMT5Encoder(nnx.Module):
                               (cfg.vocab_size, cfg.d_model), (axes.VOCAB, axes.EMBED))
     make = nnx.vmap(lambda r: UMT5Layer(cfg, rngs=r), in_axes=0, out_axes=0)
     self.layers = nnx.split_rngs(splits=cfg.num_layers)(make)(rngs)
-    self.final_norm = RMSNorm(cfg.d_model, cfg.eps, rngs=rngs)
+    self.final_norm = layers.RMSNorm(cfg.d_model, cfg.eps, rngs=rngs)
 
   def __call__(self, ids_BL: jax.Array, mask_BL: jax.Array) -> jax.Array:
     """Last hidden state [B, L, D] (fp32) of the encoder."""
