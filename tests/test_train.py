@@ -83,4 +83,4 @@ def test_tiny_model_overfits_one_batch_and_reproduces_its_chunk():
         f"({r['loss_first'] / r['loss_last']:.1f}x); action-loop RMSE {r['rmse']:.4f} "
         f"vs chunk RMS {r['rms']:.3f}")
   assert r["loss_first"] / r["loss_last"] >= 10
-  assert r["rmse"] < 0.25 * r["rms"]  # measured 0.126 vs RMS 0.63 (20%) at 500 steps
+  assert r["rmse"] < 0.25 * r["rms"]  # measured 0.10-0.13 vs RMS 0.63 at 500 steps
