@@ -26,3 +26,20 @@ def test_bench_scripts_run_on_tiny():
   assert r["step_ms"] > 0 and math.isfinite(r["loss"]) and r["layers"] == 2
   r = bench_infer.main(bench_infer.Args(preset="tiny", impl="xla", calls=3, steps=4))
   assert 0 < r["prefill_ms_p50"] and r["loop_ms_p50"] > r["one_step_call_ms_p50"] * 0.5
+
+
+@pytest.mark.slow
+def test_data_bench_runs_small(tmp_path):
+  from experiments import bench_data
+  rows = bench_data.main(bench_data.Args(episodes=2, batch=4, batches=3, warmup=2, workers=(0,),
+                                         root=str(tmp_path)))
+  assert [r["path"] for r in rows] == ["latents", "jpeg"]
+  assert all(r["samples_per_s"] > 0 for r in rows)
+
+
+@pytest.mark.slow
+def test_kernel_check_runs_on_tiny():
+  from experiments import check_kernels
+  rows = check_kernels.main(check_kernels.Args(preset="tiny", choices=("groups:xla:float32",
+                                                                       "groups:xla:bfloat16")))
+  assert rows[0]["rel_video"] < 1e-5 and 1e-4 < rows[1]["rel_video"] < 5e-2

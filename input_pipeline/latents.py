@@ -1,0 +1,109 @@
+"""Per-frame canvas latents stored next to a shard, aligned with its frame records.
+
+`write` encodes every frame's composed canvas with a frozen image encoder (the Wan2.2 VAE's
+one-frame path, or any callable with that interface) in batches and stores raw [h, w, C]
+arrays; `latents.json` records the encoder fingerprint, shape, dtype, coverage and file
+checksums, and `LatentStore.open` refuses a store that does not match what is asked for.
+This is the offline half of the feature cache: windows then read 11 latents, no JPEG.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import ml_dtypes  # noqa: F401  (registers bfloat16 with numpy)
+import numpy as np
+from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
+
+from input_pipeline.shards import FRAMES_PER_FILE, Shard, sha256
+from input_pipeline.window import compose
+
+MANIFEST = "latents.json"
+
+
+def write(shard: Shard, encode: Callable[[np.ndarray], np.ndarray], fingerprint: str,
+          batch_size: int = 16, dtype: str = "bfloat16") -> dict:
+  """Encode all frames of `shard` (uint8 canvases [N, H, W, 3] -> [N, h, w, C])."""
+  c = shard.manifest["canvas"]
+  total = int(shard.manifest["counts"]["frames"])
+  files, writer, shape = [], None, None
+  for start in range(0, total, batch_size):
+    g = np.arange(start, min(start + batch_size, total))
+    ep = np.searchsorted(shard.index["frame_offset"], g, side="right") - 1
+    recs = [shard.frames(int(e), [int(x - shard.index["frame_offset"][e])])[0] for e, x in zip(ep, g)]
+    z = np.asarray(encode(np.stack([compose(r, c["layout"], c["height"], c["width"]) for r in recs])))
+    shape = shape or z.shape[1:]
+    for gi, zi in zip(g, z.astype(dtype)):
+      if gi % FRAMES_PER_FILE == 0:
+        if writer is not None:
+          writer.close()
+        files.append(f"latents-{len(files):05d}.array_record")
+        writer = ArrayRecordWriter(str(shard.root / files[-1]), "group_size:1")
+      writer.write(np.ascontiguousarray(zi).tobytes())
+  writer.close()
+  meta = {"encoder": fingerprint, "shape": list(map(int, shape)), "dtype": dtype, "frames": total,
+          "shard_fingerprint": shard.manifest["fingerprint"], "files":
+          {f: sha256(shard.root / f) for f in files}}
+  (shard.root / MANIFEST).write_text(json.dumps(meta, indent=1))
+  return meta
+
+
+class LatentStore:
+  def __init__(self, shard: Shard, meta: dict):
+    self.shard, self.meta = shard, meta
+    self.dtype, self.shape = np.dtype(meta["dtype"]), tuple(meta["shape"])
+
+  @classmethod
+  def open(cls, shard: Shard, fingerprint: str | None = None) -> "LatentStore":
+    path = Path(shard.root) / MANIFEST
+    if not path.exists():
+      raise FileNotFoundError(f"{shard.root}: no cached latents ({MANIFEST}); run the encoder first")
+    meta = json.loads(path.read_text())
+    problems = []
+    if fingerprint is not None and meta["encoder"] != fingerprint:
+      problems.append(f"encoder {meta['encoder']} != expected {fingerprint}")
+    if meta["shard_fingerprint"] != shard.manifest["fingerprint"]:
+      problems.append("written for a different version of the shard")
+    if meta["frames"] != shard.manifest["counts"]["frames"]:
+      problems.append(f"covers {meta['frames']} of {shard.manifest['counts']['frames']} frames")
+    if problems:
+      raise ValueError(f"{shard.root}: cached latents rejected: " + "; ".join(problems))
+    return cls(shard, meta)
+
+  def __getstate__(self):
+    return {"shard": self.shard, "meta": self.meta, "dtype": self.dtype, "shape": self.shape}
+
+  def __setstate__(self, d):
+    self.__dict__.update(d)
+
+  def read(self, ep: int, ts) -> np.ndarray:
+    """float32 [n, h, w, C] for episode position `ep` at steps `ts`."""
+    readers = self.__dict__.get("_readers")
+    if readers is None:  # one list, assigned at once: grain's reader threads race here
+      readers = self._readers = [ArrayRecordReader(str(self.shard.root / f)) for f in self.meta["files"]]
+    g = self.shard.index["frame_offset"][ep] + np.asarray(ts, np.int64)
+    files, local = np.divmod(g, FRAMES_PER_FILE)
+    out = np.empty((len(g), *self.shape), np.float32)
+    for f in np.unique(files):
+      sel = np.nonzero(files == f)[0]
+      for j, data in zip(sel, readers[int(f)].read(local[sel].tolist())):
+        out[j] = np.frombuffer(data, self.dtype).reshape(self.shape)
+    return out
+
+
+def projection_encoder(channels: int = 48, stride: int = 16, seed: int = 0):
+  """A frozen stand-in with the VAE's interface: stride x stride mean-pool, fixed projection.
+
+  (fn, fingerprint); uint8 [N, H, W, 3] -> float32 [N, H/stride, W/stride, channels]. Serves
+  tests, benchmarks and the demo until real VAE latents are cached.
+  """
+  w = np.random.default_rng(seed).standard_normal((3, channels)).astype(np.float32)
+
+  def encode(x: np.ndarray) -> np.ndarray:
+    n, h, wd, _ = x.shape
+    pooled = x.reshape(n, h // stride, stride, wd // stride, stride, 3).mean((2, 4)) / 127.5 - 1
+    return (pooled.astype(np.float32) @ w).astype(np.float32)
+
+  return encode, f"projection-c{channels}-s{stride}-seed{seed}"
