@@ -18,7 +18,8 @@ from pathlib import Path
 import tyro
 
 from experiments import benchlog
-from input_pipeline import convert, embodiments, latents, lerobot, lerobot_write, pipeline, synthetic
+from input_pipeline import (convert, embodiments, latents, lerobot, lerobot_write, pipeline,
+                            stand_ins, synthetic)
 from input_pipeline.shards import Shard
 
 
@@ -41,7 +42,7 @@ def build(root: Path, a: Args) -> str:
     lerobot_write.write(src, synthetic.episodes(emb, a.episodes, (100, 140), size=(240, 320)),
                         fps=15, version="v3.0")
     convert.convert(lerobot.LeRobotReader(src), emb, dst, progress=False)
-    fn, fp = latents.projection_encoder()
+    fn, fp = stand_ins.projection_encoder()
     latents.write(Shard.open(dst), fn, fp, batch_size=64)
   return str(dst)
 

@@ -92,18 +92,3 @@ class LatentStore:
         out[j] = np.frombuffer(data, self.dtype).reshape(self.shape)
     return out
 
-
-def projection_encoder(channels: int = 48, stride: int = 16, seed: int = 0):
-  """A frozen stand-in with the VAE's interface: stride x stride mean-pool, fixed projection.
-
-  (fn, fingerprint); uint8 [N, H, W, 3] -> float32 [N, H/stride, W/stride, channels]. Serves
-  tests, benchmarks and the demo until real VAE latents are cached.
-  """
-  w = np.random.default_rng(seed).standard_normal((3, channels)).astype(np.float32)
-
-  def encode(x: np.ndarray) -> np.ndarray:
-    n, h, wd, _ = x.shape
-    pooled = x.reshape(n, h // stride, stride, wd // stride, stride, 3).mean((2, 4)) / 127.5 - 1
-    return (pooled.astype(np.float32) @ w).astype(np.float32)
-
-  return encode, f"projection-c{channels}-s{stride}-seed{seed}"

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from input_pipeline import latents, pipeline, sampling
+from input_pipeline import latents, pipeline, sampling, stand_ins
 from input_pipeline.shards import Shard
 from input_pipeline.window import WindowConfig, chunk, frame_indices
 from tests.data_util import shard
@@ -18,7 +18,7 @@ def shards(tmp_path_factory):
   out = (shard(root, "robotwin_aloha", "v3.0", num=3, seed=0),
          shard(root, "libero_franka", "v2.1", num=3, seed=1),
          shard(root, "umi", "v3.0", num=2, seed=2))
-  fn, fp = latents.projection_encoder(channels=8, stride=16)
+  fn, fp = stand_ins.projection_encoder(channels=8, stride=16)
   for s in out:
     latents.write(Shard.open(s), fn, fp, batch_size=32)
   return tuple(map(str, out))

@@ -1,0 +1,254 @@
+"""The training entry point: one `Experiment`, named presets, sharded steps, resumable runs.
+
+    python -m experiments.train demo                      # the README's main job
+    python -m experiments.train pretrain-phase1 --shards shards/a shards/b --workdir runs/p1
+    python -m experiments.train demo --steps 50 --global-batch 4   # any field overrides
+
+A run builds (or reuses) the data, fills the text cache, initialises the model (or restores
+`--init-from`, e.g. an `import-wan` checkpoint), and trains with a progress bar, TensorBoard
+events (loss terms, lr, grad norm, samples/s, MFU estimate, cache stats), periodic
+checkpoints holding state + data-iterator state + statistics + config, and a final summary.
+Re-running the same command resumes from the latest checkpoint, bit-exactly on CPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tqdm
+import tyro
+from flax import nnx
+from rich.console import Console
+from rich.table import Table
+from tensorboardX import SummaryWriter
+
+from checkpoints.manager import TrainCheckpointer
+from checkpoints.params_io import restore_model
+from experiments import embedded, flops, loop
+from input_pipeline import assemble, pipeline, stand_ins
+from input_pipeline.window import WindowConfig
+from sharding import mesh as mesh_lib, partition
+from wam_jax import configs, inference, train
+from wam_jax.batch import SOURCES, observation
+from wam_jax.model import WorldActionModel
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+  model: str = "tiny"
+  num_layers: int | None = None
+  remat: str | None = None
+  loss: configs.LossConfig = configs.LossConfig()
+  optim: configs.OptimConfig = configs.OptimConfig()
+  shards: tuple[str, ...] = ()          # empty: the embedded dataset, built under data_root
+  data_root: str = "runs/embedded"
+  latent_encoder: str | None = None     # fingerprint the shards' cached latents must carry
+  global_batch: int = 8
+  # Mixture weights in batch.SOURCES order (robot, umi, ego2robot, ego).
+  category_weights: tuple[float, float, float, float] = (0.8, 0.08, 0.1, 0.02)
+  episode_cap: int = 2000
+  workers: int = 0
+  steps: int = 300
+  epochs: float | None = None           # post-training: steps = epochs x valid starts / batch
+  workdir: str = "runs/demo"
+  save_every: int = 100
+  log_every: int = 10
+  keep: int = 3
+  mesh: tuple[int, int, int] = (1, -1, 1)   # (data, fsdp, tensor); -1: the remaining devices
+  seed: int = 0
+  init_from: str | None = None
+  peak_flops: float = 0.0               # per device, for MFU; 0: not reported
+  eval_flow_steps: int = 10
+
+
+def _posttrain(normalization_note: str, epochs: float, rtc: int = 0, **kw) -> Experiment:
+  return Experiment(model="wam-5b", global_batch=16, epochs=epochs, workers=8,
+                    loss=configs.LossConfig(rtc_max_prefix=rtc), save_every=1000,
+                    optim=configs.OptimConfig(learning_rate=5e-5), **kw)
+
+
+PRESETS: dict[str, tuple[str, Experiment]] = {
+    "demo": ("Tiny model on the embedded dataset, CPU, a few minutes: `python -m "
+             "experiments.train demo`. Builds the data, trains 300 steps at batch 8 and "
+             "prints a falling loss, checkpoints in runs/demo and the open-loop action error.",
+             Experiment(optim=configs.OptimConfig(learning_rate=2e-3, total_steps=300,
+                                                  warmup_fraction=0.05))),
+    "pretrain-phase1": ("wam-5b pretraining without L_4D (paper Table 4): AdamW 5e-5, wd 1e-2, "
+                        "5% warm-up + cosine, batch 16 per device, 235K steps: `python -m "
+                        "experiments.train pretrain-phase1 --shards ... --init-from runs/wam5b-init`.",
+                        Experiment(model="wam-5b", global_batch=16, steps=235_000, workers=8,
+                                   save_every=2000, optim=configs.OptimConfig(total_steps=245_000),
+                                   workdir="runs/pretrain")),
+    "pretrain-phase2": ("Continue phase 1 for 10K steps adding L_4D (weight 0.1) on the samples "
+                        "with a cached 4D descriptor: `python -m experiments.train pretrain-phase2 "
+                        "--shards ...` in the phase-1 workdir (it resumes at step 235K).",
+                        Experiment(model="wam-5b", global_batch=16, steps=245_000, workers=8,
+                                   save_every=2000, loss=configs.LossConfig(fourd_weight=0.1),
+                                   optim=configs.OptimConfig(total_steps=245_000),
+                                   workdir="runs/pretrain")),
+    "posttrain-libero": ("LIBERO (2 views, min-max normalisation chosen at shard writing), "
+                         "15 epochs.", _posttrain("minmax", 15, workdir="runs/post-libero")),
+    "posttrain-robotwin": ("RoboTwin 2.0 clean split, 3 views, z-score, 10 epochs.",
+                           _posttrain("zscore", 10, workdir="runs/post-robotwin")),
+    "posttrain-robodojo": ("RoboDojo, 3 views, z-score, 10 epochs.",
+                           _posttrain("zscore", 10, workdir="runs/post-robodojo")),
+    "posttrain-ebench": ("EBench, 3 views, z-score, 10 epochs.",
+                         _posttrain("zscore", 10, workdir="runs/post-ebench")),
+    "posttrain-real": ("Real robots (AC-One, Arx5, Franka+XHand, Marvin+Wuji): 10-100 epochs "
+                       "by task (paper Table 7), training-time RTC prefixes up to 16 steps.",
+                       _posttrain("zscore", 10, rtc=16, workdir="runs/post-real")),
+}
+
+
+def model_config(exp: Experiment) -> configs.ModelConfig:
+  over = {k: v for k, v in (("num_layers", exp.num_layers), ("remat", exp.remat)) if v is not None}
+  cfg = configs.get(exp.model, **over)
+  if exp.num_layers is not None:
+    from experiments.bench_train import scaled
+    cfg = scaled(cfg, exp.num_layers)
+  return cfg
+
+
+def data_iterator(exp: Experiment, cfg: configs.ModelConfig) -> tuple[pipeline.DataIterator, str | None]:
+  shards, encoder = exp.shards, exp.latent_encoder
+  if not shards:
+    shards = tuple(embedded.build(exp.data_root, cfg.canvas_height, cfg.canvas_width,
+                                  cfg.latent_channels, cfg.vae_stride))
+    encoder = embedded.latent_encoder(cfg.latent_channels, cfg.vae_stride)
+  dc = pipeline.DataConfig(
+      shards=tuple(shards), global_batch=exp.global_batch, seed=exp.seed,
+      category_weights=dict(zip(SOURCES, exp.category_weights)), episode_cap=exp.episode_cap,
+      window=WindowConfig(horizon=cfg.action_horizon, num_future=cfg.num_future,
+                          future_stride=cfg.future_stride),
+      latents=True, latent_encoder=encoder, worker_count=exp.workers)
+  return pipeline.DataIterator(dc, jax.process_index(), jax.process_count()), encoder
+
+
+def total_steps(exp: Experiment, it: pipeline.DataIterator) -> int:
+  if exp.epochs is None:
+    return exp.steps
+  starts = sum(int(s.index["num_starts"].sum()) for s in it.shards)
+  return max(1, round(exp.epochs * starts / exp.global_batch))
+
+
+def open_loop_error(state, batch, rng, flow_steps: int) -> dict[str, float]:
+  """Masked RMSE of the sampled chunk against the data chunk (normalised space)."""
+  model = state.model()
+  chunk = inference.sample_actions(model, inference.prefill(model, observation(batch)), rng,
+                                   num_steps=flow_steps)
+  m = np.asarray(batch["action_mask"], np.float64)
+  a = np.asarray(batch["actions"], np.float64)
+  err = np.sqrt(np.sum(m * (np.asarray(chunk) - a) ** 2) / m.sum())
+  return {"eval/action_rmse": float(err), "eval/action_rms": float(np.sqrt(np.sum(m * a ** 2) / m.sum()))}
+
+
+def main(exp: Experiment) -> dict:
+  console = Console()
+  cfg = model_config(exp)
+  workdir = Path(exp.workdir)
+  workdir.mkdir(parents=True, exist_ok=True)
+  it, _ = data_iterator(exp, cfg)
+  steps = total_steps(exp, it)
+  optim = dataclasses.replace(exp.optim, total_steps=max(exp.optim.total_steps, steps)) \
+      if exp.epochs is None else dataclasses.replace(exp.optim, total_steps=steps)
+  spec = assemble.ContextSpec.of(cfg)
+  contexts = assemble.Contexts(
+      spec, it.shards, Path(exp.data_root) / "cache",
+      text=stand_ins.text_encoder(cfg.t5_len, cfg.text_dim),
+      vlm=stand_ins.vlm_encoder(cfg.vlm_len, cfg.vlm_dim, cfg.latent_channels))
+  contexts.fill_text()
+
+  model = (restore_model(cfg, exp.init_from) if exp.init_from
+           else nnx.jit(lambda: WorldActionModel(cfg, rngs=nnx.Rngs(exp.seed)))())
+  state = train.create_train_state(model, optim)
+  del model
+  mesh = mesh_lib.make_mesh(*exp.mesh)
+  first = contexts(next(it))
+  step_fn, state_sh, batch_sh = partition.jit_train_step(state, first, mesh, loss_cfg=exp.loss)
+  state = partition.shard(state, state_sh)
+
+  ckpt = TrainCheckpointer(str(workdir / "checkpoints"), max_to_keep=exp.keep)
+  config_json = {"experiment": json.loads(json.dumps(dataclasses.asdict(exp), default=str)),
+                 "model": dataclasses.asdict(cfg)}
+  start = ckpt.latest_step()
+  if start is not None:
+    state, meta = ckpt.restore(state, shardings=state_sh)
+    it.set_state(meta["data"])
+    console.print(f"resumed from step {start} in {ckpt.directory}")
+  else:
+    it = data_iterator(exp, cfg)[0]   # the first batch above was only for shapes
+  stats_json = {k: v.to_json() for k, v in it.stats.items()}
+
+  tb = SummaryWriter(str(workdir / "tb"))
+  per_step = sum(flops.train_step_flops(cfg, exp.global_batch).values())
+  bar = tqdm.tqdm(total=steps, initial=int(jax.device_get(state.step)), desc=exp.model, unit="step")
+  clock = {"t": time.perf_counter()}
+
+  def batch_fn(step):
+    return partition.shard(contexts(next(it)), batch_sh)
+
+  def log(step, m):
+    now = time.perf_counter()
+    dt, clock["t"] = now - clock["t"], now
+    m["throughput/samples_per_s"] = exp.global_batch / dt
+    m["throughput/tflops"] = per_step / dt / 1e12
+    if exp.peak_flops:
+      m["throughput/mfu"] = per_step / dt / (exp.peak_flops * jax.device_count())
+    bar.update(1)
+    bar.set_postfix(loss=f"{m['loss/total']:.4f}")
+    if step % exp.log_every == 0 or step == steps:
+      m.update(contexts.metrics())
+      for k, v in m.items():
+        tb.add_scalar(k, v, step)
+
+  def meta_fn(step):
+    contexts.flush()
+    return {"data": it.get_state(), "stats": stats_json, "config": config_json}
+
+  t0 = time.perf_counter()
+  state, history = loop.run(state, step_fn, batch_fn, steps, exp.seed, ckpt, exp.save_every,
+                            meta_fn, log)
+  wall = time.perf_counter() - t0
+  bar.close()
+  if int(jax.device_get(state.step)) % exp.save_every:
+    ckpt.save(state, meta_fn(steps) | {"seed": exp.seed})
+  ckpt.wait()
+  contexts.flush()
+  held_out = dataclasses.replace(it.cfg, seed=exp.seed + 10_007, worker_count=0)
+  ev = open_loop_error(state, contexts(next(pipeline.DataIterator(held_out))),
+                       jax.random.key(exp.seed + 1), exp.eval_flow_steps)
+  for k, v in ev.items():
+    tb.add_scalar(k, v, steps)
+  tb.close()
+  losses = [h["loss/total"] for h in history]
+  k = max(1, min(20, len(losses) // 5))
+  summary = {"steps": steps, "trained_steps": len(history),
+             "loss_first": float(np.mean(losses[:k])) if losses else float("nan"),
+             "loss_last": float(np.mean(losses[-k:])) if losses else float("nan"),
+             "samples_per_s": round(len(history) * exp.global_batch / max(wall, 1e-9), 2),
+             "checkpoint": ckpt.latest_step(), "workdir": str(workdir), **ev,
+             **{k: v for k, v in contexts.metrics().items() if k.endswith("hit_rate")}}
+  table = Table(title=f"{exp.model} on {len(it.shards)} shards")
+  table.add_column("metric")
+  table.add_column("value", justify="right")
+  for key, v in summary.items():
+    table.add_row(key, f"{v:.4f}" if isinstance(v, float) else str(v))
+  console.print(table)
+  (workdir / "summary.json").write_text(json.dumps(summary, indent=1))
+  ckpt.close()
+  it.close()
+  return dict(summary, loss_history=losses)
+
+
+def cli() -> Experiment:
+  return tyro.extras.overridable_config_cli({k: v for k, v in PRESETS.items()})
+
+
+if __name__ == "__main__":
+  main(cli())

@@ -1,0 +1,57 @@
+"""The train entry point: model batches from the data stack, presets, exact resume."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from experiments import train as train_entry
+from input_pipeline import assemble, stand_ins
+from wam_jax import batch as batch_lib
+
+
+def test_presets_are_documented_and_build():
+  for name, (doc, exp) in train_entry.PRESETS.items():
+    assert "python -m experiments.train" in doc or name.startswith("posttrain"), name
+    cfg = train_entry.model_config(exp)
+    assert cfg.canonical_dim == 80
+  assert train_entry.PRESETS["pretrain-phase2"][1].loss.fourd_weight == 0.1
+  assert train_entry.PRESETS["pretrain-phase1"][1].loss.fourd_weight == 0.0
+  assert train_entry.PRESETS["posttrain-real"][1].loss.rtc_max_prefix == 16
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+  root = tmp_path_factory.mktemp("driver")
+  return train_entry.Experiment(data_root=str(root / "data"), global_batch=4, steps=12,
+                                save_every=6, log_every=3, eval_flow_steps=2,
+                                workdir=str(root / "a"))
+
+
+def test_model_batch_matches_the_model_spec(small):
+  cfg = train_entry.model_config(small)
+  it, _ = train_entry.data_iterator(small, cfg)
+  ctx = assemble.Contexts(assemble.ContextSpec.of(cfg), it.shards, small.data_root + "/cache",
+                          stand_ins.text_encoder(cfg.t5_len, cfg.text_dim),
+                          stand_ins.vlm_encoder(cfg.vlm_len, cfg.vlm_dim, cfg.latent_channels))
+  b = ctx(next(it))
+  batch_lib.validate(b, cfg)
+  spec = batch_lib.spec(cfg, 4)
+  assert {k: v.dtype for k, v in b.items()} == {k: np.dtype(v.dtype) for k, v in spec.items()}
+  n = b["vlm_mask"].sum(1)
+  assert np.all(b["vlm_mask"] == (np.arange(cfg.vlm_len)[None] < n[:, None]))  # valid first
+  assert np.all(n > 0) and np.all(b["t5_embedding"].any(-1).sum(1) > 0)
+  ctx.flush()
+
+
+@pytest.mark.slow
+def test_resume_continues_bit_exactly(small, tmp_path):
+  straight = train_entry.main(small)
+  assert straight["trained_steps"] == 12 and straight["checkpoint"] == 12
+  assert straight["loss_last"] < straight["loss_first"]
+  half = dataclasses.replace(small, workdir=str(tmp_path / "b"))
+  first = train_entry.main(dataclasses.replace(half, steps=6))
+  rest = train_entry.main(half)                 # same command, longer: resumes at step 6
+  assert first["trained_steps"] == 6 and rest["trained_steps"] == 6
+  assert first["loss_history"] + rest["loss_history"] == straight["loss_history"]
+  assert rest["eval/action_rmse"] == straight["eval/action_rmse"]
