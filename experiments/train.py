@@ -33,7 +33,7 @@ from checkpoints.params_io import restore_model
 from experiments import embedded, flops, loop
 from input_pipeline import assemble, pipeline, stand_ins
 from input_pipeline.window import WindowConfig
-from sharding import mesh as mesh_lib, partition
+from sharding import distributed, mesh as mesh_lib, partition
 from wam_jax import configs, inference, train
 from wam_jax.batch import SOURCES, observation
 from wam_jax.model import WorldActionModel
@@ -65,6 +65,11 @@ class Experiment:
   init_from: str | None = None
   peak_flops: float = 0.0               # per device, for MFU; 0: not reported
   eval_flow_steps: int = 10
+  # Multi-process start (else WAM_COORDINATOR / WAM_NUM_PROCESSES / WAM_PROCESS_ID, or JAX's
+  # cluster detection): one process per host; each reads only its share of every batch.
+  coordinator: str | None = None
+  num_processes: int | None = None
+  process_id: int | None = None
 
 
 def _posttrain(normalization_note: str, epochs: float, rtc: int = 0, **kw) -> Experiment:
@@ -149,6 +154,7 @@ def open_loop_error(state, batch, rng, flow_steps: int) -> dict[str, float]:
 
 
 def main(exp: Experiment) -> dict:
+  distributed.initialize(exp.coordinator, exp.num_processes, exp.process_id)
   console = Console()
   cfg = model_config(exp)
   workdir = Path(exp.workdir)
@@ -170,6 +176,7 @@ def main(exp: Experiment) -> dict:
   del model
   mesh = mesh_lib.make_mesh(*exp.mesh)
   first = contexts(next(it))
+  first = {k: np.concatenate([v] * jax.process_count()) for k, v in first.items()}  # global shapes
   step_fn, state_sh, batch_sh = partition.jit_train_step(state, first, mesh, loss_cfg=exp.loss)
   state = partition.shard(state, state_sh)
 
@@ -191,7 +198,7 @@ def main(exp: Experiment) -> dict:
   clock = {"t": time.perf_counter()}
 
   def batch_fn(step):
-    return partition.shard(contexts(next(it)), batch_sh)
+    return distributed.global_batch(contexts(next(it)), batch_sh)
 
   def log(step, m):
     now = time.perf_counter()
@@ -220,9 +227,11 @@ def main(exp: Experiment) -> dict:
     ckpt.save(state, meta_fn(steps) | {"seed": exp.seed})
   ckpt.wait()
   contexts.flush()
-  held_out = dataclasses.replace(it.cfg, seed=exp.seed + 10_007, worker_count=0)
-  ev = open_loop_error(state, contexts(next(pipeline.DataIterator(held_out))),
-                       jax.random.key(exp.seed + 1), exp.eval_flow_steps)
+  ev = {}
+  if jax.process_count() == 1:  # held-out windows: a sampler seed no training step used
+    held_out = dataclasses.replace(it.cfg, seed=exp.seed + 10_007, worker_count=0)
+    ev = open_loop_error(state, contexts(next(pipeline.DataIterator(held_out))),
+                         jax.random.key(exp.seed + 1), exp.eval_flow_steps)
   for k, v in ev.items():
     tb.add_scalar(k, v, steps)
   tb.close()

@@ -55,4 +55,28 @@ for shape in ((1, 2, 2), (2, 2, 1)):
   out[str(shape)] = {"losses": losses, "param_max_abs_err": err, "fc1_spec": str(kernel.sharding.spec),
                      "fc1_shard": list(kernel.addressable_shards[0].data.shape),
                      "fc1_shape": list(kernel.shape)}
+
+# Restore the last (data x fsdp) state onto other meshes: bit-identical arrays, new layouts,
+# and the next step's loss equal to continuing on the original mesh.
+import tempfile  # noqa: E402
+
+from checkpoints.manager import TrainCheckpointer  # noqa: E402
+
+ckpt = TrainCheckpointer(tempfile.mkdtemp(), async_save=False)
+ckpt.save(state, {"seed": 0})
+ckpt.wait()
+saved = [np.asarray(x) for x in jax.tree.leaves(state)]
+_, cont = step(state, partition.shard(batch, batch_sh), jax.random.key(STEPS))
+out["restore"] = {"continue_loss": float(cont["loss/total"])}
+for shape, devices in (((1, 4, 1), None), ((1, 1, 1), jax.devices()[:1])):
+  mesh = mesh_lib.make_mesh(*shape, devices=devices)
+  target = fresh()
+  step2, sh2, bsh2 = partition.jit_train_step(target, batch, mesh, loss_cfg=loss_cfg)
+  restored, _ = ckpt.restore(target, shardings=sh2)
+  exact = all(np.array_equal(np.asarray(a), b) for a, b in zip(jax.tree.leaves(restored), saved))
+  kernel = restored.params["blocks"]["video"]["ffn"]["fc1"]["kernel"].get_value()
+  fc1_shard = list(kernel.addressable_shards[0].data.shape)
+  _, m = step2(restored, partition.shard(batch, bsh2), jax.random.key(STEPS))  # donates
+  out["restore"][str(shape)] = {"exact": exact, "loss": float(m["loss/total"]),
+                                "fc1_shard": fc1_shard}
 print(json.dumps(out))

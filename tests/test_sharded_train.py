@@ -43,3 +43,14 @@ def test_sharded_step_equals_single_device(result, shape):
     assert shard == [full[0], full[1] // 2, full[2] // 2]
   else:                      # data x fsdp: embed over fsdp=2, no tensor axis
     assert shard == [full[0], full[1] // 2, full[2]]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shape", ["(1, 4, 1)", "(1, 1, 1)"])
+def test_restore_onto_a_different_mesh(result, shape):
+  got = result["restore"][shape]
+  assert got["exact"]                                  # bit-identical parameters and Adam state
+  np.testing.assert_allclose(got["loss"], result["restore"]["continue_loss"], rtol=1e-5)
+  full = result["(2, 2, 1)"]["fc1_shape"]
+  expect = [full[0], full[1] // 4, full[2]] if shape == "(1, 4, 1)" else full
+  assert got["fc1_shard"] == expect
