@@ -35,6 +35,7 @@ class Args:
   peak: float = 790e12
   out: str | None = None
   preset: str = "wam-5b"  # "tiny" for a CPU smoke run
+  unroll: int = 1  # layer-scan unroll of prefill and action step (30: fully unrolled)
 
 
 def pct(xs, q):
@@ -42,7 +43,8 @@ def pct(xs, q):
 
 
 def main(a: Args) -> dict:
-  cfg = configs.get(a.preset, attention_kernel=a.kernel, attention_impl=a.impl, remat="none")
+  cfg = configs.get(a.preset, attention_kernel=a.kernel, attention_impl=a.impl, remat="none",
+                    inference_unroll=a.unroll)
   graphdef, params = nnx.split(nnx.jit(lambda: WorldActionModel(cfg, rngs=nnx.Rngs(0)))())
   params = jax.tree.map(lambda p: p.astype(jnp.bfloat16), params)
   obs = jax.tree.map(jnp.asarray, observation(example_batch(cfg, 1, seed=0)))
@@ -68,7 +70,7 @@ def main(a: Args) -> dict:
   pf, sf = flops.prefill_flops(cfg), flops.action_step_flops(cfg)
   floor_pre = max(nbytes["video_expert"] / a.bandwidth, pf / a.peak)
   floor_step = max(nbytes["action_expert"] / a.bandwidth, sf / a.peak)
-  res = {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps,
+  res = {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps, "unroll": a.unroll,
          "prefill_ms_p50": pct(t_pre, 50), "prefill_ms_p99": pct(t_pre, 99),
          "loop_ms_p50": pct(t_samp, 50), "loop_ms_p99": pct(t_samp, 99),
          "one_step_call_ms_p50": pct(t_one, 50),

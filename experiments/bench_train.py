@@ -39,15 +39,8 @@ class Args:
   preset: str = "wam-5b"  # "tiny" for a CPU smoke run
 
 
-def scaled(cfg: configs.ModelConfig, layers: int) -> configs.ModelConfig:
-  s = lambda b: max(1, min(layers, round(b * layers / cfg.num_layers)))
-  return dataclasses.replace(cfg, num_layers=layers, align_source_block=s(cfg.align_source_block),
-                             student_block=s(cfg.student_block),
-                             align_target_block=s(cfg.align_target_block))
-
-
 def main(a: Args) -> dict:
-  cfg = scaled(configs.get(a.preset, attention_kernel=a.kernel, attention_impl=a.impl,
+  cfg = configs.with_layers(configs.get(a.preset, attention_kernel=a.kernel, attention_impl=a.impl,
                            remat=a.remat), a.layers)
   model = nnx.jit(lambda: WorldActionModel(cfg, rngs=nnx.Rngs(0)))()
   state = train.create_train_state(model, configs.OptimConfig())

@@ -19,7 +19,6 @@ import tyro
 from flax import nnx
 
 from experiments import benchlog
-from experiments.bench_train import scaled
 from wam_jax import configs, losses
 from wam_jax.batch import example_batch, observation
 from wam_jax.model import WorldActionModel
@@ -64,7 +63,7 @@ def forward(cfg: configs.ModelConfig, state, batch, noisy):
 
 
 def main(a: Args) -> list[dict]:
-  base = scaled(configs.get(a.preset, remat="none"), a.layers)
+  base = configs.with_layers(configs.get(a.preset, remat="none"), a.layers)
   _, state = nnx.split(nnx.jit(lambda: WorldActionModel(base, rngs=nnx.Rngs(0)))())
   state = fill_zeros(state)
   batch = jax.tree.map(jnp.asarray, example_batch(base, a.batch, seed=0))

@@ -33,7 +33,7 @@ from checkpoints.params_io import restore_model
 from experiments import embedded, flops, loop
 from input_pipeline import assemble, pipeline, stand_ins
 from input_pipeline.window import WindowConfig
-from sharding import distributed, mesh as mesh_lib, partition
+from sharding import distributed, mesh as mesh_lib, partition, rules as rules_lib
 from wam_jax import configs, inference, train
 from wam_jax.batch import SOURCES, observation
 from wam_jax.model import WorldActionModel
@@ -61,6 +61,7 @@ class Experiment:
   log_every: int = 10
   keep: int = 3
   mesh: tuple[int, int, int] = (1, -1, 1)   # (data, fsdp, tensor); -1: the remaining devices
+  rules: tuple[str, ...] = ()           # logical-axis rule overrides, e.g. mlp=none embed=fsdp
   seed: int = 0
   init_from: str | None = None
   peak_flops: float = 0.0               # per device, for MFU; 0: not reported
@@ -72,7 +73,8 @@ class Experiment:
   process_id: int | None = None
 
 
-def _posttrain(normalization_note: str, epochs: float, rtc: int = 0, **kw) -> Experiment:
+def _posttrain(epochs: float, rtc: int = 0, **kw) -> Experiment:
+  """Post-training shape; the normalisation mode is chosen when the shards are written."""
   return Experiment(model="wam-5b", global_batch=16, epochs=epochs, workers=8,
                     loss=configs.LossConfig(rtc_max_prefix=rtc), save_every=1000,
                     optim=configs.OptimConfig(learning_rate=5e-5), **kw)
@@ -98,26 +100,22 @@ PRESETS: dict[str, tuple[str, Experiment]] = {
                                    optim=configs.OptimConfig(total_steps=245_000),
                                    workdir="runs/pretrain")),
     "posttrain-libero": ("LIBERO (2 views, min-max normalisation chosen at shard writing), "
-                         "15 epochs.", _posttrain("minmax", 15, workdir="runs/post-libero")),
+                         "15 epochs.", _posttrain(15, workdir="runs/post-libero")),
     "posttrain-robotwin": ("RoboTwin 2.0 clean split, 3 views, z-score, 10 epochs.",
-                           _posttrain("zscore", 10, workdir="runs/post-robotwin")),
+                           _posttrain(10, workdir="runs/post-robotwin")),
     "posttrain-robodojo": ("RoboDojo, 3 views, z-score, 10 epochs.",
-                           _posttrain("zscore", 10, workdir="runs/post-robodojo")),
+                           _posttrain(10, workdir="runs/post-robodojo")),
     "posttrain-ebench": ("EBench, 3 views, z-score, 10 epochs.",
-                         _posttrain("zscore", 10, workdir="runs/post-ebench")),
+                         _posttrain(10, workdir="runs/post-ebench")),
     "posttrain-real": ("Real robots (AC-One, Arx5, Franka+XHand, Marvin+Wuji): 10-100 epochs "
                        "by task (paper Table 7), training-time RTC prefixes up to 16 steps.",
-                       _posttrain("zscore", 10, rtc=16, workdir="runs/post-real")),
+                       _posttrain(10, rtc=16, workdir="runs/post-real")),
 }
 
 
 def model_config(exp: Experiment) -> configs.ModelConfig:
-  over = {k: v for k, v in (("num_layers", exp.num_layers), ("remat", exp.remat)) if v is not None}
-  cfg = configs.get(exp.model, **over)
-  if exp.num_layers is not None:
-    from experiments.bench_train import scaled
-    cfg = scaled(cfg, exp.num_layers)
-  return cfg
+  cfg = configs.get(exp.model, **({"remat": exp.remat} if exp.remat else {}))
+  return configs.with_layers(cfg, exp.num_layers) if exp.num_layers else cfg
 
 
 def data_iterator(exp: Experiment, cfg: configs.ModelConfig) -> tuple[pipeline.DataIterator, str | None]:
@@ -161,8 +159,9 @@ def main(exp: Experiment) -> dict:
   workdir.mkdir(parents=True, exist_ok=True)
   it, _ = data_iterator(exp, cfg)
   steps = total_steps(exp, it)
-  optim = dataclasses.replace(exp.optim, total_steps=max(exp.optim.total_steps, steps)) \
-      if exp.epochs is None else dataclasses.replace(exp.optim, total_steps=steps)
+  # The schedule spans the run; a preset's longer schedule (phase 1 of 245K steps) is kept.
+  optim = dataclasses.replace(exp.optim, total_steps=(
+      steps if exp.epochs is not None else max(exp.optim.total_steps, steps)))
   spec = assemble.ContextSpec.of(cfg)
   contexts = assemble.Contexts(
       spec, it.shards, Path(exp.data_root) / "cache",
@@ -177,7 +176,8 @@ def main(exp: Experiment) -> dict:
   mesh = mesh_lib.make_mesh(*exp.mesh)
   first = contexts(next(it))
   first = {k: np.concatenate([v] * jax.process_count()) for k, v in first.items()}  # global shapes
-  step_fn, state_sh, batch_sh = partition.jit_train_step(state, first, mesh, loss_cfg=exp.loss)
+  step_fn, state_sh, batch_sh = partition.jit_train_step(
+      state, first, mesh, rules_lib.with_overrides(exp.rules), loss_cfg=exp.loss)
   state = partition.shard(state, state_sh)
 
   ckpt = TrainCheckpointer(str(workdir / "checkpoints"), max_to_keep=exp.keep)

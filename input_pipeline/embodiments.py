@@ -47,8 +47,6 @@ class Embodiment:
         cols = [getattr(f, k) for k in ("cols", "pos", "rot") if hasattr(f, k)]
         if any(b > width or a < 0 for a, b in cols):
           raise ValueError(f"{self.name}: {what} field {f} reads past the native width {width}")
-    if self.derived and any(isinstance(f, (FingerWidth,)) for f in self.state_fields):
-      raise ValueError(f"{self.name}: derived actions need invertible gripper state fields")
 
   @property
   def derived(self) -> bool:

@@ -97,7 +97,7 @@ class LeRobotReader:
     rel = self.info.get("data_path", V21_DATA).format(episode_chunk=chunk, episode_index=ep)
     return pq.read_table(self.root / rel)
 
-  def _video(self, meta: dict, key: str, length: int) -> np.ndarray:
+  def _video(self, meta: dict, key: str) -> np.ndarray:
     ep = meta["episode_index"]
     if self.version == "v3.0":
       rel = self.info.get("video_path", V30_VIDEO).format(
@@ -135,9 +135,8 @@ class LeRobotReader:
         raise EpisodeError(self.name, ep, k, "column missing from the data file")
     task_index = int(_column(rows, "task_index")[0]) if "task_index" in rows.column_names else 0
     tasks = meta.get("tasks") or [self.tasks.get(task_index, "")]
-    length = rows.num_rows
     return RawEpisode(
         dataset=self.name, index=ep, task=str(tasks[0]), fps=self.fps,
         timestamps=_column(rows, "timestamp")[order].astype(np.float64),
         state=cat(state_keys), action=cat(action_keys) if action_keys else None,
-        views=lambda: {k: self._video(meta, k, length) for k in view_keys})
+        views=lambda: {k: self._video(meta, k) for k in view_keys})

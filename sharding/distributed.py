@@ -27,14 +27,15 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
   if explicit and (num_processes is None or process_id is None):
     raise ValueError("a coordinator address needs num_processes and process_id "
                      "(flags or WAM_NUM_PROCESSES / WAM_PROCESS_ID)")
-  if explicit and num_processes == 1:
+  cluster = any(k in os.environ for k in ("SLURM_JOB_ID", "OMPI_COMM_WORLD_SIZE", "TPU_WORKER_ID"))
+  if (explicit and num_processes == 1) or not (explicit or cluster):
     return False
-  if jax.config.jax_platforms in (None, "", "cpu") or os.environ.get("JAX_PLATFORMS") == "cpu":
-    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+  if os.environ.get("JAX_PLATFORMS", jax.config.jax_platforms or "") in ("", "cpu"):
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")  # before any backend starts
   if explicit:
     jax.distributed.initialize(coordinator, num_processes, process_id,
                                local_device_ids=local_device_ids)
-  elif any(k in os.environ for k in ("SLURM_JOB_ID", "OMPI_COMM_WORLD_SIZE", "TPU_WORKER_ID")):
+  else:
     jax.distributed.initialize()
   return jax.process_count() > 1
 

@@ -35,3 +35,22 @@ def param_specs(state: nnx.State, rules=DEFAULT_RULES, mesh_axes=("data", "fsdp"
   rules = dict(rules)
   return jax.tree.map(lambda v: axes.to_spec(logical_names(v), rules, mesh_axes), state,
                       is_leaf=lambda x: isinstance(x, nnx.Variable))
+
+
+def with_overrides(overrides, base=DEFAULT_RULES):
+  """Rules from config strings "logical=mesh[+mesh]" ("none" replicates), over `base`.
+
+  `("embed=fsdp", "mlp=none", "batch=data+fsdp")` -> the rules tuple `partition` takes.
+  """
+  rules = dict(base)
+  for item in overrides:
+    name, sep, target = item.partition("=")
+    if not sep or name not in rules:
+      raise ValueError(f"sharding rule {item!r}: expected logical=mesh_axis with logical in "
+                       f"{sorted(rules)}")
+    parts = tuple(t for t in target.split("+") if t)
+    bad = [p for p in parts if p not in ("data", "fsdp", "tensor", "none")]
+    if bad or ("none" in parts and len(parts) > 1):
+      raise ValueError(f"sharding rule {item!r}: mesh axes must be data, fsdp, tensor or none")
+    rules[name] = None if parts in ((), ("none",)) else parts[0] if len(parts) == 1 else parts
+  return tuple(rules.items())

@@ -1,3 +1,5 @@
+import dataclasses
+
 import chex
 import numpy as np
 import jax
@@ -7,6 +9,7 @@ from flax import nnx
 
 from wam_jax import inference
 from wam_jax.batch import observation
+from wam_jax.model import WorldActionModel
 
 
 @pytest.fixture(scope="module")
@@ -60,3 +63,13 @@ def test_cache_layout(tiny_cfg, tiny_model, tiny_batch):
                                   tiny_cfg.head_dim)
   assert cache["video_ctx_v"].shape == (L, 4, tiny_cfg.video_ctx_len, tiny_cfg.video_cross_heads,
                                         tiny_cfg.head_dim)
+
+
+def test_unrolled_inference_passes_match_the_scan(tiny_cfg, tiny_model, tiny_batch):
+  graphdef, params = nnx.split(tiny_model)
+  unrolled = nnx.merge(nnx.split(WorldActionModel(
+      dataclasses.replace(tiny_cfg, inference_unroll=tiny_cfg.num_layers), rngs=nnx.Rngs(0)))[0], params)
+  obs = observation(tiny_batch)
+  a = inference.sample_actions(tiny_model, inference.prefill(tiny_model, obs), jax.random.key(3), 4)
+  b = inference.sample_actions(unrolled, inference.prefill(unrolled, obs), jax.random.key(3), 4)
+  np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)

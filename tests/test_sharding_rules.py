@@ -1,4 +1,5 @@
 import jax
+import pytest
 from flax import nnx
 from jax.sharding import PartitionSpec as P
 
@@ -30,3 +31,13 @@ def test_default_rules_map_wan_weights():
   assert blk["self_attn"]["o"]["kernel"] == P(None, "tensor", "fsdp")
   assert blk["ffn"]["fc1"]["kernel"] == P(None, "fsdp", "tensor")
   assert specs["patch_embedding"]["kernel"] == P(None, "fsdp")
+
+
+def test_rule_overrides_from_config_strings():
+  r = dict(rules.with_overrides(("mlp=none", "batch=data", "embed=fsdp+tensor")))
+  assert r["mlp"] is None and r["batch"] == "data" and r["embed"] == ("fsdp", "tensor")
+  assert r["heads"] == "tensor"                       # untouched defaults stay
+  with pytest.raises(ValueError, match="logical=mesh_axis"):
+    rules.with_overrides(("embedding=fsdp",))
+  with pytest.raises(ValueError, match="mesh axes must be"):
+    rules.with_overrides(("mlp=model",))

@@ -7,7 +7,7 @@ import pytest
 
 from experiments import train as train_entry
 from input_pipeline import assemble, stand_ins
-from wam_jax import batch as batch_lib
+from wam_jax import batch as batch_lib, configs
 
 
 def test_presets_are_documented_and_build():
@@ -24,6 +24,7 @@ def test_presets_are_documented_and_build():
 def small(tmp_path_factory):
   root = tmp_path_factory.mktemp("driver")
   return train_entry.Experiment(data_root=str(root / "data"), global_batch=4, steps=12,
+                                optim=configs.OptimConfig(learning_rate=2e-3, total_steps=12),
                                 save_every=6, log_every=3, eval_flow_steps=2,
                                 workdir=str(root / "a"))
 

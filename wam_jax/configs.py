@@ -69,6 +69,9 @@ class ModelConfig:
   attention_kernel: AttentionKernel = "groups"
   attention_impl: str | None = None  # None (XLA picks), "xla" or "cudnn"
   remat: RematPolicy = "full"
+  # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
+  # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
+  inference_unroll: int = 1
 
   def __post_init__(self):
     if self.video_dim % self.head_dim or self.action_dim % self.head_dim:
@@ -195,6 +198,14 @@ def _tiny() -> ModelConfig:
 
 
 PRESETS = {"wam-5b": _wam_5b, "tiny": _tiny}
+
+
+def with_layers(cfg: ModelConfig, layers: int) -> ModelConfig:
+  """`cfg` at another depth, the tap blocks moved proportionally (benchmarks, reduced runs)."""
+  s = lambda b: max(1, min(layers, round(b * layers / cfg.num_layers)))
+  return dataclasses.replace(cfg, num_layers=layers, align_source_block=s(cfg.align_source_block),
+                             student_block=s(cfg.student_block),
+                             align_target_block=s(cfg.align_target_block))
 
 
 def get(name: str, **overrides) -> ModelConfig:

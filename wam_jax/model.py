@@ -245,7 +245,7 @@ class WorldActionModel(nnx.Module):
       xv, kv, video_ctx_kv = blocks.video_block(blk.video, xv, video, layout, cfg)
       return xv, (kv, blk.action.context_kv(ctx_a), video_ctx_kv)
 
-    _, (kv, ctx_kv, video_ctx_kv) = jax.lax.scan(body, x_v, params)
+    _, (kv, ctx_kv, video_ctx_kv) = jax.lax.scan(body, x_v, params, unroll=cfg.inference_unroll)
     return {"k": kv[0], "v": kv[1], "ctx_k": ctx_kv[0], "ctx_v": ctx_kv[1],
             "video_ctx_k": video_ctx_kv[0], "video_ctx_v": video_ctx_kv[1],
             "ctx_len": ctx_len_a, "action_mask": obs["action_mask"].astype(bool),
@@ -265,7 +265,8 @@ class WorldActionModel(nnx.Module):
       p_layer, k, v, ck, cv = xs
       return blocks.action_block(nnx.merge(graphdef, p_layer), xa, stream, (k, v), (ck, cv), cfg), None
 
-    x_a, _ = jax.lax.scan(body, x_a, (params, cache["k"], cache["v"], cache["ctx_k"], cache["ctx_v"]))
+    x_a, _ = jax.lax.scan(body, x_a, (params, cache["k"], cache["v"], cache["ctx_k"], cache["ctx_v"]),
+                          unroll=cfg.inference_unroll)
     return self.action_head(x_a, e)
 
 
