@@ -66,6 +66,7 @@ class Experiment:
   init_from: str | None = None
   peak_flops: float = 0.0               # per device, for MFU; 0: not reported
   eval_flow_steps: int = 10
+  descriptor_every: int = 0             # one sample in N carries a 4D teacher descriptor
   # Multi-process start (else WAM_COORDINATOR / WAM_NUM_PROCESSES / WAM_PROCESS_ID, or JAX's
   # cluster detection): one process per host; each reads only its share of every batch.
   coordinator: str | None = None
@@ -97,6 +98,7 @@ PRESETS: dict[str, tuple[str, Experiment]] = {
                         "--shards ...` in the phase-1 workdir (it resumes at step 235K).",
                         Experiment(model="wam-5b", global_batch=16, steps=245_000, workers=8,
                                    save_every=2000, loss=configs.LossConfig(fourd_weight=0.1),
+                                   descriptor_every=16,
                                    optim=configs.OptimConfig(total_steps=245_000),
                                    workdir="runs/pretrain")),
     "posttrain-libero": ("LIBERO (2 views, min-max normalisation chosen at shard writing), "
@@ -140,6 +142,13 @@ def total_steps(exp: Experiment, it: pipeline.DataIterator) -> int:
   return max(1, round(exp.epochs * starts / exp.global_batch))
 
 
+def initial_model(exp: Experiment, cfg: configs.ModelConfig) -> WorldActionModel:
+  """Fresh (seeded) or from a params checkpoint, e.g. Wan2.2 weights from `convert import-wan`."""
+  if exp.init_from:
+    return restore_model(cfg, exp.init_from)
+  return nnx.jit(lambda: WorldActionModel(cfg, rngs=nnx.Rngs(exp.seed)))()
+
+
 def open_loop_error(state, batch, rng, flow_steps: int) -> dict[str, float]:
   """Masked RMSE of the sampled chunk against the data chunk (normalised space)."""
   model = state.model()
@@ -166,11 +175,12 @@ def main(exp: Experiment) -> dict:
   contexts = assemble.Contexts(
       spec, it.shards, Path(exp.data_root) / "cache",
       text=stand_ins.text_encoder(cfg.t5_len, cfg.text_dim),
-      vlm=stand_ins.vlm_encoder(cfg.vlm_len, cfg.vlm_dim, cfg.latent_channels))
+      vlm=stand_ins.vlm_encoder(cfg.vlm_len, cfg.vlm_dim, cfg.latent_channels),
+      teacher=stand_ins.descriptor_teacher(cfg.descriptor_dim),
+      descriptor_every=exp.descriptor_every)
   contexts.fill_text()
 
-  model = (restore_model(cfg, exp.init_from) if exp.init_from
-           else nnx.jit(lambda: WorldActionModel(cfg, rngs=nnx.Rngs(exp.seed)))())
+  model = initial_model(exp, cfg)
   state = train.create_train_state(model, optim)
   del model
   mesh = mesh_lib.make_mesh(*exp.mesh)
@@ -188,8 +198,9 @@ def main(exp: Experiment) -> dict:
     state, meta = ckpt.restore(state, shardings=state_sh)
     it.set_state(meta["data"])
     console.print(f"resumed from step {start} in {ckpt.directory}")
-  else:
-    it = data_iterator(exp, cfg)[0]   # the first batch above was only for shapes
+  else:                               # the first batch above was only for shapes
+    it.close()
+    it = data_iterator(exp, cfg)[0]
   stats_json = {k: v.to_json() for k, v in it.stats.items()}
 
   tb = SummaryWriter(str(workdir / "tb"))

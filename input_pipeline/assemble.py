@@ -1,8 +1,10 @@
 """Pipeline batches (cached latents) + cached contexts -> the model's batch (wam_jax.batch.spec).
 
 T5 embeddings are cached per instruction, VLM contexts per (shard version, episode, frame,
-view layout): both through `FeatureCache`, so the encoders run once per key. The 4D teacher
-descriptor is not produced yet: `descriptor_valid` is False and L_4D sees no sample.
+view layout), 4D teacher descriptors per (shard version, episode, t): all through
+`FeatureCache`, so each encoder runs once per key. As in the paper's phase 2, only one sample
+in `descriptor_every` (by global position in the batch) carries a descriptor; the others
+have `descriptor_valid` False and L_4D ignores them. 0 disables descriptors.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from input_pipeline.shards import Shard
 
 TEXT_PREPROCESSING = "instruction-words/1"
 VLM_PREPROCESSING = "current-latent+instruction/1"
+DESCRIPTOR_PREPROCESSING = "window-latents/1"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,9 +39,15 @@ class ContextSpec:
 
 
 class Contexts:
-  def __init__(self, spec: ContextSpec, shards: list[Shard], root, text, vlm, online: bool = True):
-    """text, vlm: (encode, fingerprint) pairs, e.g. from `stand_ins`."""
-    self.spec, self.shards = spec, shards
+  def __init__(self, spec: ContextSpec, shards: list[Shard], root, text, vlm, teacher=None,
+               descriptor_every: int = 0, online: bool = True):
+    """text, vlm, teacher: (encode, fingerprint) pairs, e.g. from `stand_ins`."""
+    self.spec, self.shards, self.every = spec, shards, descriptor_every
+    if descriptor_every and teacher is None:
+      raise ValueError("descriptor_every > 0 needs a 4D teacher encoder")
+    self.teacher = teacher and FeatureCache(root, "descriptor", teacher[1], DESCRIPTOR_PREPROCESSING,
+                                            (spec.descriptor_dim,), "float32", teacher[0],
+                                            online=online)
     self.t5 = FeatureCache(root, "t5", text[1], TEXT_PREPROCESSING, (spec.t5_len, spec.text_dim),
                            "float32", text[0], online=online)
     self.vlm = FeatureCache(root, "vlm", vlm[1], VLM_PREPROCESSING, (spec.vlm_len, spec.vlm_dim + 1),
@@ -64,19 +73,32 @@ class Contexts:
             for s, e, t in zip(b["shard"], b["episode"], b["t"])]
     vlm = self.vlm.get_many(keys, list(zip(b["observed_latents"][:, 2], texts)))
     n = len(texts)
+    desc = np.zeros((n, self.spec.descriptor_dim), np.float32)
+    valid = np.zeros(n, bool)
+    if self.every:
+      valid = b["pos"] % self.every == 0
+      rows = np.nonzero(valid)[0]
+      keys = [cache_key(self.shards[b["shard"][r]].manifest["fingerprint"], b["episode"][r],
+                        b["t"][r], "", DESCRIPTOR_PREPROCESSING, self.teacher.fingerprint)
+              for r in rows]
+      windows = [np.concatenate([b["observed_latents"][r], b["future_latents"][r]]) for r in rows]
+      if len(rows):
+        desc[rows] = self.teacher.get_many(keys, windows)
     return {
         "observed_latents": b["observed_latents"], "future_latents": b["future_latents"],
         "future_valid": b["future_valid"], "actions": b["actions"],
         "action_mask": b["action_mask"], "state": b["state"], "t5_embedding": t5,
         "vlm_context": vlm[..., :-1], "vlm_mask": vlm[..., -1] > 0.5,
         "source": b["source"].astype(np.int32),
-        "descriptor": np.zeros((n, self.spec.descriptor_dim), np.float32),
-        "descriptor_valid": np.zeros(n, bool),
+        "descriptor": desc, "descriptor_valid": valid,
     }
 
+  def caches(self) -> list[FeatureCache]:
+    return [c for c in (self.t5, self.vlm, self.teacher) if c is not None]
+
   def metrics(self) -> dict[str, float]:
-    return {**self.t5.counters.as_metrics("cache/t5"), **self.vlm.counters.as_metrics("cache/vlm")}
+    return {k: v for c in self.caches() for k, v in c.counters.as_metrics(f"cache/{c.kind}").items()}
 
   def flush(self) -> None:
-    self.t5.flush()
-    self.vlm.flush()
+    for c in self.caches():
+      c.flush()

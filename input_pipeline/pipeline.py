@@ -74,7 +74,8 @@ class _Sample:
           0, self.cfg.rtc_max_prefix + 1))
     out.update(source=np.int32(CATEGORIES.index(cat)),
                loss_weight=np.float32(self.cfg.loss_weights.get(cat, 1.0)),
-               rtc_prefix=np.int32(prefix), shard=np.int32(d.shard), step=np.int64(step))
+               rtc_prefix=np.int32(prefix), shard=np.int32(d.shard), step=np.int64(step),
+               pos=np.int32(pos))
     return out
 
 

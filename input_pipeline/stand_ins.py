@@ -60,3 +60,29 @@ def vlm_encoder(length: int, dim: int, latent_channels: int, vocab: int = 4096, 
     return out
 
   return encode, f"latent-words-l{length}-d{dim}-c{latent_channels}-seed{seed}"
+
+
+def descriptor_teacher(dim: int = 1430, components: int = 5, seed: int = 3):
+  """Window latents [3 + F, h, w, C] -> float32 [dim] (the Track4World descriptor stand-in).
+
+  Like the real teacher's clip descriptor it summarises motion over the action horizon:
+  per future slice the spatial mean and spread of its change from the current latent, then a
+  fixed projection split into `components` parts, each l2-normalised (as the paper does).
+  """
+  sizes = [dim // components + (i < dim % components) for i in range(components)]
+  proj = {}
+
+  def encode(windows: list[np.ndarray]) -> np.ndarray:
+    out = np.zeros((len(windows), dim), np.float32)
+    for i, z in enumerate(windows):
+      diff = z[3:] - z[2:3]                               # future slices minus current
+      feat = np.concatenate([diff.mean((1, 2)), diff.std((1, 2))], -1).reshape(-1)
+      w = proj.get(feat.size)
+      if w is None:
+        w = proj[feat.size] = np.random.default_rng(seed).standard_normal(
+            (feat.size, dim)).astype(np.float32) / np.sqrt(feat.size)
+      parts = np.split(feat @ w, np.cumsum(sizes)[:-1])
+      out[i] = np.concatenate([p / max(np.linalg.norm(p), 1e-8) for p in parts])
+    return out
+
+  return encode, f"motion-stats-d{dim}-k{components}-seed{seed}"

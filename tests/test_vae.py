@@ -90,3 +90,24 @@ def test_frame_count_and_strictness(pair):
     vae.load_diffusers(ours, sd)
   assert "missing decoder.conv_out.bias" in str(err.value)
   assert "shape of encoder.conv_in.weight" in str(err.value)
+
+
+def test_vae_fills_the_latent_cache_of_a_shard(pair, tmp_path):
+  from experiments.encoders import wan_vae_encoder
+  from input_pipeline import latents, window
+  from input_pipeline.shards import Shard
+  from tests.data_util import shard as make_shard
+  _, ours = pair
+  root = make_shard(tmp_path, "libero_franka", "v3.0", num=1, length=(10, 12))
+  s = Shard.open(root)
+  encode, fp = wan_vae_encoder(ours)
+  latents.write(s, encode, fp, batch_size=8, dtype="float32")
+  store = latents.LatentStore.open(s, fp)
+  z = store.read(0, [0, 5])
+  c = s.manifest["canvas"]
+  canvas = window.compose(s.frames(0, [5])[0], c["layout"], c["height"], c["width"])
+  direct = ours.encode(jnp.asarray(canvas[None, None], jnp.float32) / 127.5 - 1.0)[0, 0]
+  assert z.shape == (2, 4, 6, Z)
+  np.testing.assert_allclose(z[1], np.asarray(direct), rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match="encoder"):
+    latents.LatentStore.open(s, "wan22-vae-otherweights")
