@@ -45,9 +45,9 @@ class Contexts:
     self.spec, self.shards, self.every = spec, shards, descriptor_every
     if descriptor_every and teacher is None:
       raise ValueError("descriptor_every > 0 needs a 4D teacher encoder")
-    self.teacher = teacher and FeatureCache(root, "descriptor", teacher[1], DESCRIPTOR_PREPROCESSING,
-                                            (spec.descriptor_dim,), "float32", teacher[0],
-                                            online=online)
+    self.teacher = None if not descriptor_every else FeatureCache(
+        root, "descriptor", teacher[1], DESCRIPTOR_PREPROCESSING, (spec.descriptor_dim,),
+        "float32", teacher[0], online=online)
     self.t5 = FeatureCache(root, "t5", text[1], TEXT_PREPROCESSING, (spec.t5_len, spec.text_dim),
                            "float32", text[0], online=online)
     self.vlm = FeatureCache(root, "vlm", vlm[1], VLM_PREPROCESSING, (spec.vlm_len, spec.vlm_dim + 1),
