@@ -33,8 +33,9 @@ class DataConfig:
   global_batch: int = 8
   seed: int = 0
   category_weights: Mapping[str, float] = dataclasses.field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
+  # Per-sample action-loss weight by category (paper: robot 1.0, UMI 0.5, ego2robot/ego 0.1).
   loss_weights: Mapping[str, float] = dataclasses.field(
-      default_factory=lambda: {c: 1.0 for c in CATEGORIES})
+      default_factory=lambda: {"robot": 1.0, "umi": 0.5, "ego2robot": 0.1, "ego": 0.1})
   episode_cap: int = 2000
   window: WindowConfig = WindowConfig()
   latents: bool = False          # read cached latents instead of decoding JPEG frames
