@@ -64,6 +64,8 @@ def test_batches_fields_and_determinism(shards):
   assert x["actions"].shape == (4, 32, 80) and x["action_mask"].shape == (4, 32, 80)
   assert np.all(x["actions"][~x["action_mask"]] == 0)
   assert x["frames"].std() > 10                           # real decoded pixels, not zeros
+  weight = {0: 1.0, 1: 0.5, 2: 0.1, 3: 0.1}               # by batch.SOURCES index
+  assert x["loss_weight"].tolist() == [weight[int(s)] for s in x["source"]]
   c = take(pipeline.DataIterator(dataclasses.replace(config(shards), seed=4)), 1)[0]
   assert not np.array_equal(c["t"], x["t"]) or not np.array_equal(c["shard"], x["shard"])
 
