@@ -13,11 +13,12 @@ step() {  # step SECONDS command...
   echo "=== $*"; timeout "$need" "$@" 2>&1 | grep -v "^WARNING: All log messages" | tail -n 12
 }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
-step 100 python -m experiments.check_kernels --layers 2 --out "$OUT/kernels.jsonl"
-step 170 python -m experiments.bench_infer --calls 50 --out "$OUT/infer.jsonl"
-for args in "--kernel groups --impl cudnn" "--kernel dense --impl cudnn" \
-            "--kernel groups --impl xla" "--kernel groups --impl cudnn --remat dots_no_batch" \
-            "--kernel groups --impl cudnn --batch 16"; do
-  step 90 python -m experiments.bench_train --layers 8 --batch 8 $args --out "$OUT/train.jsonl"
+# Inference: the unrolled layer scan (unmeasured so far) against the rolled baseline.
+step 200 python -m experiments.bench_infer --calls 50 --unroll 30 --out "$OUT/infer.jsonl"
+step 150 python -m experiments.bench_infer --calls 50 --out "$OUT/infer.jsonl"
+# Train: the best measured setting first (2026-12-13 H200: 54.6% MFU), then its neighbours.
+for args in "--batch 16" "--batch 24" "--layers 16 --batch 16"; do
+  step 160 python -m experiments.bench_train --layers 8 --remat dots_no_batch $args \
+      --steps 6 --out "$OUT/train.jsonl"
 done
-step 120 python -m experiments.bench_train --layers 16 --batch 8 --out "$OUT/train.jsonl"
+step 150 python -m experiments.check_kernels --layers 2 --out "$OUT/kernels.jsonl"
