@@ -12,6 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from input_pipeline import convert, embodiments, hdf5, lerobot, lerobot_write, synthetic
+from input_pipeline import shards
 from input_pipeline.shards import Shard
 from tests.data_util import lerobot_dataset
 
@@ -39,13 +40,12 @@ def test_lerobot_round_trip(tmp_path, version):
       assert wrong > err or np.allclose(ep.views[k][1:], ep.views[k][:-1])
 
 
-def test_hdf5_reader(tmp_path):
-  path = tmp_path / "libero_task.hdf5"
+def libero_hdf5(path, demos=2):
   rng = np.random.default_rng(0)
   with h5py.File(path, "w") as f:
     data = f.create_group("data")
     data.attrs["problem_info"] = json.dumps({"language_instruction": "open the drawer"})
-    for d in range(2):
+    for d in range(demos):
       g = data.create_group(f"demo_{d}")
       t = 12 + d
       g["actions"] = rng.uniform(-1, 1, (t, 7))
@@ -56,6 +56,12 @@ def test_hdf5_reader(tmp_path):
       img = np.zeros((t, 32, 32, 3), np.uint8)
       img[:, :4] = 255                   # stored upside down: a bright top band
       obs["agentview_rgb"] = img
+      obs["eye_in_hand_rgb"] = np.full((t, 32, 32, 3), 90, np.uint8)
+  return path
+
+
+def test_hdf5_reader(tmp_path):
+  path = libero_hdf5(tmp_path / "libero_task.hdf5")
   r = hdf5.Hdf5Reader(path, fps=20, flip_views=["agentview_rgb"])
   assert r.task == "open the drawer" and len(r.episodes) == 2
   raw = r.read(1, ["ee_pos", "ee_ori", "gripper_states"], ["actions"], ["agentview_rgb"])
@@ -141,3 +147,24 @@ def test_write_shards_cli(tmp_path):
   m = json.loads((tmp_path / "cli" / "manifest.json").read_text())
   assert m["counts"]["episodes"] == 3 and m["dataset"]["version"] == "v3.0"
   assert set(m["files"]) >= {"episodes.array_record", "index.npz", "stats.json"}
+
+
+def test_write_shards_cli_hdf5(tmp_path):
+  path = libero_hdf5(tmp_path / "libero_task.hdf5", demos=3)
+  out = subprocess.run([sys.executable, "-m", "experiments.write_shards", "--source", str(path),
+                        "--format", "hdf5", "--fps", "20", "--embodiment", "libero_franka",
+                        "--state-keys", "ee_pos", "ee_ori", "gripper_states",
+                        "--action-keys", "actions", "--view-keys", "agentview_rgb",
+                        "eye_in_hand_rgb", "--flip-views", "agentview_rgb", "eye_in_hand_rgb",
+                        "--out", str(tmp_path / "s"), "--height", "64", "--width", "96"],
+                       capture_output=True, text=True, timeout=300)
+  assert out.returncode == 0, out.stderr[-2000:]
+  m = json.loads((tmp_path / "s" / "manifest.json").read_text())
+  assert m["counts"]["episodes"] == 3 and m["counts"]["frames"] == 12 + 13 + 14
+  assert m["dataset"]["format"] == "hdf5" and m["tasks"] == ["open the drawer"]
+  shard = Shard.open(tmp_path / "s")
+  rec = shard.frames(0, [0])[0]
+  # agentview 32x32 letterboxed into its 64x48 slot: rows 8..56; stored upside down, so after
+  # the flip the bright band (image rows 0..4 as stored) lands at canvas rows 50..56.
+  left = shards.decode_jpeg(rec["views"][0])
+  assert left[51:55].mean() > 200 and left[9:13].mean() < 30 and left[:6].max() < 30
