@@ -221,6 +221,18 @@ _marvin = (Copy((0, 7), "left_joints"), Copy((7, 19), "left_hand"),
 register(Embodiment("marvin_wuji", "robot", ("observation.state",), 54, _marvin, _ALOHA_VIEWS,
                     ("action",), 54, _marvin))
 
+# Meta-World Sawyer (envs/metaworld_suite.py): state = hand position (3, m) + gripper opening
+# (0 closed .. 1 open); the hand never rotates, so only the position slots of the EEF state
+# are filled. Action = hand displacement (3, 1 cm per unit, in the base frame, which is the
+# EEF frame up to the fixed orientation) + gripper effort (-1 open, +1 close).
+register(Embodiment(
+    "metaworld_sawyer", "robot", ("observation.state",), 4,
+    (Copy((0, 3), "left_eef"), Gripper((3, 4), "left_gripper", 0.0, 1.0)),
+    ("observation.images.corner", "observation.images.gripper"),
+    ("action",), 4,
+    (Copy((0, 3), "left_eef", scale=0.01), Gripper((3, 4), "left_gripper", closed=1.0, open=-1.0)),
+    fps=80))
+
 # UMI, bimanual: per gripper pose pos (3) + rotvec (3) + openness (0..1); actions from t+1.
 register(Embodiment(
     "umi", "umi", ("observation.state",), 14,

@@ -23,11 +23,16 @@ def _take(x: np.ndarray, cols: Cols) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class Copy:
-  """Absolute quantity (joints, hand, base, torso): copied into a component's first slots."""
+  """A quantity copied into a component's slots from `offset`, times `scale` (units).
+
+  Absolute joints, hand, base, torso; also a bare translation delta into an EEF slot
+  (Meta-World's hand displacement, scale = metres per action unit).
+  """
 
   cols: Cols
   component: str
   offset: int = 0
+  scale: float = 1.0
 
   @property
   def slots(self) -> Cols:
@@ -35,14 +40,14 @@ class Copy:
 
   def state(self, native, out):
     a, b = self.slots
-    out[..., a:b] = _take(native, self.cols)
+    out[..., a:b] = _take(native, self.cols) * self.scale
 
   def action(self, native, state_c, out):
     self.state(native, out)
 
   def to_native(self, action_c, state_c, out):
     a, b = self.slots
-    out[..., self.cols[0]:self.cols[1]] = action_c[..., a:b]
+    out[..., self.cols[0]:self.cols[1]] = action_c[..., a:b] / self.scale
 
 
 @dataclasses.dataclass(frozen=True)

@@ -47,7 +47,7 @@ def test_components_match_design_table():
 EXPECTED_MASKS = {  # (state dims, action dims)
     "libero_franka": (10, 7), "robotwin_aloha": (14, 14), "robodojo": (14, 14),
     "ac_one": (14, 14), "ebench": (23, 17), "arx5": (10, 7), "franka_xhand": (42, 36),
-    "marvin_wuji": (54, 54), "umi": (20, 14), "ego_human": (20, 14),
+    "marvin_wuji": (54, 54), "umi": (20, 14), "ego_human": (20, 14), "metaworld_sawyer": (4, 4),
 }
 
 

@@ -1,0 +1,1 @@
+"""Simulated manipulation environments: tasks, scripted experts, success checks, cameras."""

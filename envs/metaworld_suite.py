@@ -1,0 +1,122 @@
+"""Single-arm tasks on Meta-World's Sawyer (MuJoCo): instruction, two cameras, expert, success.
+
+Meta-World ships the robot model, the task physics, a scripted expert per task and a success
+check; this module gives them one interface: `reset(seed)` / `step(action)` return the
+native state (hand position, gripper opening) and, when asked, rendered views. The native
+action is Meta-World's: hand displacement in [-1, 1] (x 1 cm per step) and gripper effort
+(-1 open, +1 close). Rendering is offscreen (`MUJOCO_GL=egl`), shadows and reflections off.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import warnings
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+ACTION_SCALE = 0.01  # metres of hand motion per unit of action (Meta-World's action_scale)
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+  name: str          # Meta-World v3 task id
+  instruction: str
+  policy: str        # metaworld.policies class name
+  max_steps: int = 200
+
+
+TASKS: dict[str, Task] = {t.name: t for t in (
+    Task("reach-v3", "reach the red target", "SawyerReachV3Policy"),
+    Task("push-v3", "push the puck to the goal", "SawyerPushV3Policy"),
+    Task("pick-place-v3", "pick up the puck and place it at the goal", "SawyerPickPlaceV3Policy"),
+    Task("drawer-open-v3", "open the drawer", "SawyerDrawerOpenV3Policy"),
+    Task("button-press-topdown-v3", "press the button from the top", "SawyerButtonPressTopdownV3Policy"),
+    Task("door-open-v3", "open the door", "SawyerDoorOpenV3Policy"),
+    Task("window-open-v3", "slide the window open", "SawyerWindowOpenV3Policy"),
+)}
+VIEWS = ("corner", "gripperPOV")
+
+
+class SawyerTask:
+  def __init__(self, task: str, size: tuple[int, int] = (96, 128), render: bool = True):
+    from metaworld import policies
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE as ENVS
+    if task not in TASKS:
+      raise KeyError(f"unknown task {task!r}; known: {sorted(TASKS)}")
+    self.task = TASKS[task]
+    self._make = lambda seed: ENVS[f"{task}-goal-observable"](seed=seed)
+    self._policy_cls = getattr(policies, self.task.policy)
+    self.size, self.render_views = size, render
+    self.env = self._make(0)
+    self._renderer = None
+
+  # ---- episode -------------------------------------------------------------------------
+  def reset(self, seed: int) -> dict:
+    self.env = self._make(seed)          # the seed fixes the object and goal layout
+    with warnings.catch_warnings():
+      warnings.simplefilter("ignore")
+      self._obs, _ = self.env.reset(seed=seed)
+    self.success = False
+    return self.observation()
+
+  def step(self, action: np.ndarray) -> dict:
+    action = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+    self._obs, _, _, _, info = self.env.step(action)
+    self.success = self.success or bool(info["success"])
+    return self.observation()
+
+  def expert(self):
+    """The task's scripted expert: native state dict -> native action."""
+    policy = self._policy_cls()
+    return lambda _obs: np.clip(policy.get_action(self._obs), -1.0, 1.0)
+
+  def check_success(self) -> bool:
+    """Meta-World's success predicate on the current physics state (not latched)."""
+    _, info = self.env.evaluate_state(self._obs, np.zeros(4))
+    return bool(info["success"])
+
+  # ---- observation ---------------------------------------------------------------------
+  def observation(self) -> dict:
+    out = {"state": np.asarray(self._obs[:4], np.float32)}   # hand xyz (m), gripper 0..1
+    if self.render_views:
+      out["views"] = {v: self._render(v) for v in VIEWS}
+    return out
+
+  def _render(self, camera: str) -> np.ndarray:
+    if self._renderer is None or self._renderer_model is not self.env.model:
+      self.close()
+      self._renderer = mujoco.Renderer(self.env.model, *self.size)
+      self._renderer_model = self.env.model
+    self._renderer.update_scene(self.env.data, camera=camera)
+    self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+    self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+    img = self._renderer.render()
+    return np.ascontiguousarray(img[::-1]) if camera.startswith("corner") else img  # corner is upside down
+
+  def close(self) -> None:
+    if self._renderer is not None:
+      self._renderer.close()
+      self._renderer = None
+
+
+def rollout(env: SawyerTask, seed: int, policy=None, max_steps: int | None = None,
+            stop_on_success: bool = True) -> dict:
+  """One episode: arrays of states, actions, views; `policy=None` runs the expert."""
+  obs = env.reset(seed)
+  policy = policy or env.expert()
+  states, actions, views = [], [], {v: [] for v in VIEWS} if env.render_views else {}
+  for _ in range(max_steps or env.task.max_steps):
+    a = np.asarray(policy(obs), np.float32)
+    states.append(obs["state"])
+    actions.append(a)
+    for v in views:
+      views[v].append(obs["views"][v])
+    obs = env.step(a)
+    if env.success and stop_on_success:
+      break
+  return {"state": np.stack(states), "action": np.stack(actions), "success": env.success,
+          "views": {v: np.stack(x) for v, x in views.items()}, "steps": len(actions)}
