@@ -70,7 +70,8 @@ class SawyerTask:
     return self.observation()
 
   def expert(self):
-    """The task's scripted expert: native state dict -> native action."""
+    """The task's scripted expert as a policy. It is privileged: it reads the simulator's full
+    39-D observation (object and goal poses), not the observation dict it is handed."""
     policy = self._policy_cls()
     return lambda _obs: np.clip(policy.get_action(self._obs), -1.0, 1.0)
 
