@@ -34,6 +34,7 @@ from input_pipeline import assemble, pipeline, stand_ins
 from input_pipeline.window import WindowConfig
 from sharding import distributed, mesh as mesh_lib, partition, rules as rules_lib
 from wam_jax import configs, inference, train
+from wam_jax import batch as batch_lib
 from wam_jax.batch import SOURCES, observation
 from wam_jax.model import WorldActionModel
 
@@ -183,10 +184,9 @@ def main(exp: Experiment) -> dict:
   state = train.create_train_state(model, optim)
   del model
   mesh = mesh_lib.make_mesh(*exp.mesh)
-  first = contexts(next(it))
-  first = {k: np.concatenate([v] * jax.process_count()) for k, v in first.items()}  # global shapes
   step_fn, state_sh, batch_sh = partition.jit_train_step(
-      state, first, mesh, rules_lib.with_overrides(exp.rules), loss_cfg=exp.loss)
+      state, batch_lib.spec(cfg, exp.global_batch), mesh, rules_lib.with_overrides(exp.rules),
+      loss_cfg=exp.loss)
   state = partition.shard(state, state_sh)
 
   ckpt = TrainCheckpointer(str(workdir / "checkpoints"), max_to_keep=exp.keep)
@@ -197,9 +197,6 @@ def main(exp: Experiment) -> dict:
     state, meta = ckpt.restore(state, shardings=state_sh)
     it.set_state(meta["data"])
     console.print(f"resumed from step {start} in {ckpt.directory}")
-  else:                               # the first batch above was only for shapes
-    it.close()
-    it = data_iterator(exp, cfg)[0]
   stats_json = {k: v.to_json() for k, v in it.stats.items()}
 
   tb = SummaryWriter(str(workdir / "tb"))

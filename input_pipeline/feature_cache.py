@@ -61,7 +61,6 @@ class FeatureCache:
     self._lock = threading.Lock()
     self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"cache-{kind}")
     self._pending: list[concurrent.futures.Future] = []
-    self._filling = False
 
   # ---- disk format: magic, JSON header line, raw array bytes ---------------------------
   def _path(self, key: str) -> Path:
@@ -107,8 +106,11 @@ class FeatureCache:
       while len(self._memory) > self.memory_items:
         self._memory.popitem(last=False)
 
-  def get_many(self, keys: Sequence[str], items: Sequence) -> np.ndarray:
-    """[n, *shape]: cached values for `keys`; misses encode `items` (aligned with keys)."""
+  def get_many(self, keys: Sequence[str], items: Sequence, fill: bool = False) -> np.ndarray:
+    """[n, *shape]: cached values for `keys`; misses encode `items` (aligned with keys).
+
+    An offline cache refuses absent keys unless `fill` (its `fill` pass); corrupt ones are
+    re-encoded in either mode."""
     out = np.empty((len(keys), *self.shape), self.dtype)
     todo, absent = [], []
     for i, key in enumerate(keys):
@@ -132,7 +134,7 @@ class FeatureCache:
         absent.append(i)
       todo.append(i)
     if todo:
-      if absent and not self.online and not self._filling:
+      if absent and not (self.online or fill):
         raise KeyError(f"{self.kind}: {len(absent)} keys missing from the offline cache "
                        f"{self.root} (first: {keys[absent[0]]}); run fill() first")
       self.counters.misses += len(todo)
@@ -154,13 +156,9 @@ class FeatureCache:
 
   # ---- offline mode --------------------------------------------------------------------
   def fill(self, keys: Sequence[str], items: Sequence, batch_size: int = 64) -> dict:
-    self._filling = True
-    try:
-      for s in range(0, len(keys), batch_size):
-        self.get_many(keys[s:s + batch_size], items[s:s + batch_size])
-      self.flush()
-    finally:
-      self._filling = False
+    for s in range(0, len(keys), batch_size):
+      self.get_many(keys[s:s + batch_size], items[s:s + batch_size], fill=True)
+    self.flush()
     manifest = {"kind": self.kind, "fingerprint": self.fingerprint,
                 "preprocessing": self.preprocessing, "shape": list(self.shape),
                 "dtype": self.dtype.str, "keys": sorted(set(keys))}

@@ -50,18 +50,22 @@ class Copy:
     out[..., self.cols[0]:self.cols[1]] = action_c[..., a:b] / self.scale
 
 
+class _WholeComponent:
+  """Fields that fill their whole (one-slot) component."""
+
+  @property
+  def slots(self) -> Cols:
+    return canonical.slots(self.component)
+
+
 @dataclasses.dataclass(frozen=True)
-class Gripper:
+class Gripper(_WholeComponent):
   """Affine map of a 1-D native gripper value onto canonical 0 = closed, 1 = open."""
 
   cols: Cols
   component: str
   closed: float
   open: float
-
-  @property
-  def slots(self) -> Cols:
-    return canonical.slots(self.component)
 
   def state(self, native, out):
     out[..., self.slots[0]] = (_take(native, self.cols)[..., 0] - self.closed) / (self.open - self.closed)
@@ -74,16 +78,12 @@ class Gripper:
 
 
 @dataclasses.dataclass(frozen=True)
-class FingerWidth:
+class FingerWidth(_WholeComponent):
   """State-only gripper opening from two finger joint positions: (q0 - q1) / max_width."""
 
   cols: Cols
   component: str
   max_width: float
-
-  @property
-  def slots(self) -> Cols:
-    return canonical.slots(self.component)
 
   def state(self, native, out):
     q = _take(native, self.cols)
@@ -91,7 +91,7 @@ class FingerWidth:
 
 
 @dataclasses.dataclass(frozen=True)
-class FingertipGripper:
+class FingertipGripper(_WholeComponent):
   """State-only human gripper openness from fingertips (paper, ego action alignment).
 
   cols hold thumb, index, middle tip positions (9, metres, one frame):
@@ -100,10 +100,6 @@ class FingertipGripper:
 
   cols: Cols
   component: str
-
-  @property
-  def slots(self) -> Cols:
-    return canonical.slots(self.component)
 
   def state(self, native, out):
     tips = _take(native, self.cols)

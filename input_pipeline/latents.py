@@ -17,7 +17,7 @@ import ml_dtypes  # noqa: F401  (registers bfloat16 with numpy)
 import numpy as np
 from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
 
-from input_pipeline.shards import FRAMES_PER_FILE, Shard, sha256
+from input_pipeline.shards import FRAMES_PER_FILE, Shard, read_many, sha256
 from input_pipeline.window import compose
 
 MANIFEST = "latents.json"
@@ -28,20 +28,21 @@ def write(shard: Shard, encode: Callable[[np.ndarray], np.ndarray], fingerprint:
   """Encode all frames of `shard` (uint8 canvases [N, H, W, 3] -> [N, h, w, C])."""
   c = shard.manifest["canvas"]
   total = int(shard.manifest["counts"]["frames"])
-  files, writer, shape = [], None, None
-  for start in range(0, total, batch_size):
-    g = np.arange(start, min(start + batch_size, total))
-    ep = np.searchsorted(shard.index["frame_offset"], g, side="right") - 1
-    recs = [shard.frames(int(e), [int(x - shard.index["frame_offset"][e])])[0] for e, x in zip(ep, g)]
+  files, writer, shape, gi = [], None, None, 0
+  chunks = [(e, ts[s:s + batch_size]) for e in range(shard.num_episodes)
+            for ts in [np.arange(shard.index["length"][e])] for s in range(0, len(ts), batch_size)]
+  for e, ts in chunks:
+    recs = shard.frames(e, ts)
     z = np.asarray(encode(np.stack([compose(r, c["layout"], c["height"], c["width"]) for r in recs])))
     shape = shape or z.shape[1:]
-    for gi, zi in zip(g, z.astype(dtype)):
+    for zi in z.astype(dtype):
       if gi % FRAMES_PER_FILE == 0:
         if writer is not None:
           writer.close()
         files.append(f"latents-{len(files):05d}.array_record")
         writer = ArrayRecordWriter(str(shard.root / files[-1]), "group_size:1")
       writer.write(np.ascontiguousarray(zi).tobytes())
+      gi += 1
   writer.close()
   meta = {"encoder": fingerprint, "shape": list(map(int, shape)), "dtype": dtype, "frames": total,
           "shard_fingerprint": shard.manifest["fingerprint"], "files":
@@ -83,12 +84,7 @@ class LatentStore:
     readers = self.__dict__.get("_readers")
     if readers is None:  # one list, assigned at once: grain's reader threads race here
       readers = self._readers = [ArrayRecordReader(str(self.shard.root / f)) for f in self.meta["files"]]
-    g = self.shard.index["frame_offset"][ep] + np.asarray(ts, np.int64)
-    files, local = np.divmod(g, FRAMES_PER_FILE)
-    out = np.empty((len(g), *self.shape), np.float32)
-    for f in np.unique(files):
-      sel = np.nonzero(files == f)[0]
-      for j, data in zip(sel, readers[int(f)].read(local[sel].tolist())):
-        out[j] = np.frombuffer(data, self.dtype).reshape(self.shape)
-    return out
+    data = read_many(readers, self.shard.index["frame_offset"][ep] + np.asarray(ts, np.int64))
+    return np.stack([np.frombuffer(d, self.dtype).reshape(self.shape) for d in data]
+                    ).astype(np.float32)
 

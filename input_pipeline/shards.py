@@ -42,6 +42,18 @@ def sha256(path) -> str:
   return h.hexdigest()
 
 
+def read_many(readers: list[ArrayRecordReader], global_index) -> list[bytes]:
+  """Records at global indices over files of FRAMES_PER_FILE records: one read per file."""
+  g = np.asarray(global_index, np.int64)
+  out: list = [None] * len(g)
+  files, local = np.divmod(g, FRAMES_PER_FILE)
+  for f in np.unique(files):
+    sel = np.nonzero(files == f)[0]
+    for j, data in zip(sel, readers[int(f)].read(local[sel].tolist())):
+      out[j] = data
+  return out
+
+
 def encode_jpeg(img: np.ndarray, quality: int) -> bytes:
   return simplejpeg.encode_jpeg(np.ascontiguousarray(img), quality=quality, colorspace="RGB")
 
@@ -184,11 +196,5 @@ class Shard:
   def frames(self, i: int, ts) -> list[dict]:
     """Frame records of episode i at steps ts (one batched read per file)."""
     _, fr = self._readers()
-    g = self.index["frame_offset"][i] + np.asarray(ts, np.int64)
-    out: list = [None] * len(g)
-    files, local = np.divmod(g, FRAMES_PER_FILE)
-    for f in np.unique(files):
-      sel = np.nonzero(files == f)[0]
-      for j, data in zip(sel, fr[int(f)].read(local[sel].tolist())):
-        out[j] = records.unpack(data)
-    return out
+    return [records.unpack(d) for d in
+            read_many(fr, self.index["frame_offset"][i] + np.asarray(ts, np.int64))]
