@@ -18,6 +18,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from envs.perturb import Perturbation  # noqa: E402
+
 ACTION_SCALE = 0.01  # metres of hand motion per unit of action (Meta-World's action_scale)
 
 
@@ -26,17 +28,31 @@ class Task:
   name: str          # Meta-World v3 task id
   instruction: str
   policy: str        # metaworld.policies class name
+  paraphrases: tuple[str, ...] = ()  # the language perturbation's levels 1..3
   max_steps: int = 200
 
 
 TASKS: dict[str, Task] = {t.name: t for t in (
-    Task("reach-v3", "reach the red target", "SawyerReachV3Policy"),
-    Task("push-v3", "push the puck to the goal", "SawyerPushV3Policy"),
-    Task("pick-place-v3", "pick up the puck and place it at the goal", "SawyerPickPlaceV3Policy"),
-    Task("drawer-open-v3", "open the drawer", "SawyerDrawerOpenV3Policy"),
-    Task("button-press-topdown-v3", "press the button from the top", "SawyerButtonPressTopdownV3Policy"),
-    Task("door-open-v3", "open the door", "SawyerDoorOpenV3Policy"),
-    Task("window-open-v3", "slide the window open", "SawyerWindowOpenV3Policy"),
+    Task("reach-v3", "reach the red target", "SawyerReachV3Policy",
+         ("move the gripper to the red target", "go to the red goal",
+          "bring your hand to the red marker")),
+    Task("push-v3", "push the puck to the goal", "SawyerPushV3Policy",
+         ("slide the puck to the target", "move the puck over to the goal by pushing it",
+          "shove the disc onto the marked spot")),
+    Task("pick-place-v3", "pick up the puck and place it at the goal", "SawyerPickPlaceV3Policy",
+         ("grasp the puck and put it on the target", "lift the puck and set it down at the goal",
+          "take the disc and drop it at the marked point")),
+    Task("drawer-open-v3", "open the drawer", "SawyerDrawerOpenV3Policy",
+         ("pull the drawer open", "slide the drawer out", "pull out the drawer by its handle")),
+    Task("button-press-topdown-v3", "press the button from the top",
+         "SawyerButtonPressTopdownV3Policy",
+         ("push the button down", "press down on the button from above",
+          "hit the button with a downward press")),
+    Task("door-open-v3", "open the door", "SawyerDoorOpenV3Policy",
+         ("swing the door open", "pull the door open by its handle", "open up the cabinet door")),
+    Task("window-open-v3", "slide the window open", "SawyerWindowOpenV3Policy",
+         ("open the window", "push the window sideways to open it",
+          "slide the window pane to the open position")),
 )}
 VIEWS = ("corner", "gripperPOV")
 
@@ -52,16 +68,29 @@ class SawyerTask:
     self._policy_cls = getattr(policies, self.task.policy)
     self.size, self.render_views = size, render
     self.env = self._make(0)
+    self.perturbation, self._noise = Perturbation(), None
     self._renderer = None
 
   # ---- episode -------------------------------------------------------------------------
-  def reset(self, seed: int) -> dict:
+  def reset(self, seed: int, perturbation: Perturbation = Perturbation()) -> dict:
     self.env = self._make(seed)          # the seed fixes the object and goal layout
+    self.perturbation, self._noise = perturbation, perturbation.rng(seed + 1)
+    if perturbation.axis == "layout" and perturbation.level:
+      vec = self.env._last_rand_vec     # frozen per seed; reset_model derives the targets
+      self.env._last_rand_vec = vec + perturbation.shift(seed, vec.size, 0.02, xy_only=True)
+    if perturbation.axis == "robot_init" and perturbation.level:
+      self.env.hand_init_pos = self.env.hand_init_pos + perturbation.shift(seed, 3, 0.03)
     with warnings.catch_warnings():
       warnings.simplefilter("ignore")
       self._obs, _ = self.env.reset(seed=seed)
+    perturbation.after_reset(self.env.model, VIEWS, seed)
+    mujoco.mj_forward(self.env.model, self.env.data)  # camera/light poses from the edited model
     self.success = False
     return self.observation()
+
+  @property
+  def instruction(self) -> str:
+    return self.perturbation.instruction(self.task.instruction, self.task.paraphrases)
 
   def step(self, action: np.ndarray) -> dict:
     action = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
@@ -85,7 +114,7 @@ class SawyerTask:
     out = {"state": np.asarray(self._obs[:4], np.float32)}   # hand xyz (m), gripper 0..1
     if self.render_views:
       out["views"] = {v: self._render(v) for v in VIEWS}
-    return out
+    return self.perturbation.observe(out, self._noise)
 
   def _render(self, camera: str) -> np.ndarray:
     if self._renderer is None or self._renderer_model is not self.env.model:
@@ -105,9 +134,9 @@ class SawyerTask:
 
 
 def rollout(env: SawyerTask, seed: int, policy=None, max_steps: int | None = None,
-            stop_on_success: bool = True) -> dict:
+            stop_on_success: bool = True, perturbation: Perturbation = Perturbation()) -> dict:
   """One episode: arrays of states, actions, views; `policy=None` runs the expert."""
-  obs = env.reset(seed)
+  obs = env.reset(seed, perturbation)
   policy = policy or env.expert()
   states, actions, views = [], [], {v: [] for v in VIEWS} if env.render_views else {}
   for _ in range(max_steps or env.task.max_steps):

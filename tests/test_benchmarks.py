@@ -21,11 +21,25 @@ def test_flop_counts_match_hand_arithmetic():
 
 
 @pytest.mark.slow
-def test_bench_scripts_run_on_tiny():
+def test_bench_scripts_run_on_tiny(tmp_path):
   r = bench_train.main(bench_train.Args(preset="tiny", layers=2, batch=2, impl="xla", steps=2))
   assert r["step_ms"] > 0 and math.isfinite(r["loss"]) and r["layers"] == 2
-  r = bench_infer.main(bench_infer.Args(preset="tiny", impl="xla", calls=3, steps=4))
-  assert 0 < r["prefill_ms_p50"] and r["loop_ms_p50"] > r["one_step_call_ms_p50"] * 0.5
+  rows = bench_infer.main(bench_infer.Args(preset="tiny", impl="xla", calls=3, steps=4,
+                                          variants=("", "unroll=4 flow_unroll=1"),
+                                          trace=str(tmp_path)))
+  for r in rows:
+    assert 0 < r["prefill_ms_p50"] and r["loop_ms_p50"] > r["one_step_call_ms_p50"] * 0.5
+  # Unrolled, the layer and flow loops are gone (on CPU, threefry's noise draw keeps one).
+  assert rows[0]["hlo_loop"]["whiles"] == 3 and rows[1]["hlo_loop"]["whiles"] == 1
+  assert rows[0]["hlo_prefill"]["whiles"] == 1 and rows[1]["hlo_prefill"]["whiles"] == 0
+  assert rows[1]["trace_loop"] == {"device_events": 0}  # CPU: no device process in the trace
+
+
+def test_variant_parsing():
+  assert bench_infer.parse_variant("unroll=30 flow_unroll=1 xla_gpu_graph_min_graph_size=1") == (
+      {"inference_unroll": 30, "flow_unroll": True}, {"xla_gpu_graph_min_graph_size": "1"})
+  with pytest.raises(ValueError, match="unknown variant key"):
+    bench_infer.parse_variant("unrol=3")
 
 
 @pytest.mark.slow

@@ -68,7 +68,7 @@ def test_cache_layout(tiny_cfg, tiny_model, tiny_batch):
 def test_unrolled_inference_passes_match_the_scan(tiny_cfg, tiny_model, tiny_batch):
   graphdef, params = nnx.split(tiny_model)
   unrolled = nnx.merge(nnx.split(WorldActionModel(
-      dataclasses.replace(tiny_cfg, inference_unroll=tiny_cfg.num_layers), rngs=nnx.Rngs(0)))[0], params)
+      dataclasses.replace(tiny_cfg, inference_unroll=tiny_cfg.num_layers, flow_unroll=True), rngs=nnx.Rngs(0)))[0], params)
   obs = observation(tiny_batch)
   a = inference.sample_actions(tiny_model, inference.prefill(tiny_model, obs), jax.random.key(3), 4)
   b = inference.sample_actions(unrolled, inference.prefill(unrolled, obs), jax.random.key(3), 4)

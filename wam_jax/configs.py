@@ -72,6 +72,9 @@ class ModelConfig:
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
   inference_unroll: int = 1
+  # Unroll the Euler loop of `sample_actions`: a straight-line program with no device loop,
+  # so XLA can put the whole action loop into few command buffers (CUDA graphs).
+  flow_unroll: bool = False
 
   def __post_init__(self):
     if self.video_dim % self.head_dim or self.action_dim % self.head_dim:

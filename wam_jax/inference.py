@@ -37,7 +37,11 @@ def sample_fn(graphdef, params, cache: Mapping[str, jax.Array], rng: jax.Array, 
     v = model.action_velocity(cache, x, sigma)
     return jnp.where(hold, prefix, x + (sigmas[i + 1] - sigmas[i]) * v)
 
-  x = jax.lax.fori_loop(0, num_steps, step, x)
+  if model.config.flow_unroll:  # straight-line: no device loop left in the program
+    for i in range(num_steps):
+      x = step(i, x)
+  else:
+    x = jax.lax.fori_loop(0, num_steps, step, x)
   return x * mask
 
 
