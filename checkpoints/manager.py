@@ -58,6 +58,14 @@ class TrainCheckpointer:
         state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
     return jax.tree.unflatten(treedef, list(out["state"])), dict(out["meta"])
 
+  def read_meta(self, step: int | None = None) -> dict:
+    """The JSON metadata alone (config, statistics, data state): what a target state needs."""
+    step = self.latest_step() if step is None else step
+    if step is None:
+      raise FileNotFoundError(f"no committed checkpoint in {self.directory}")
+    out = self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+    return dict(out["meta"])
+
   def close(self) -> None:
     self._mngr.wait_until_finished()
     self._mngr.close()

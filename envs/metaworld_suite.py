@@ -55,6 +55,9 @@ TASKS: dict[str, Task] = {t.name: t for t in (
           "slide the window pane to the open position")),
 )}
 VIEWS = ("corner", "gripperPOV")
+EMBODIMENT = "metaworld_sawyer"   # input_pipeline's registry entry for this robot
+VIEW_KEYS = {"corner": "observation.images.corner", "gripperPOV": "observation.images.gripper"}
+ACTION_LOW, ACTION_HIGH = -np.ones(4, np.float32), np.ones(4, np.float32)
 
 
 class SawyerTask:

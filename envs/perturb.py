@@ -7,7 +7,8 @@ seed, axis), so level k of an episode is a fixed, repeatable scene:
 * robot_init — the hand starts 3 cm x level away from its default start;
 * language   — the instruction replaced by paraphrase `level` of the task;
 * light      — lights dimmed by 20% x level and their direction turned;
-* texture    — table, floor and wall materials tinted towards a random colour (level / 4);
+* texture    — table, floor and wall materials (or geom colours) tinted towards a random
+               colour (level / 4);
 * noise      — Gaussian pixel noise (σ = 6 x level grey levels) and state noise (4 mm x level);
 * layout     — object and goal positions shifted 2 cm x level in x/y (the task's own targets
                follow, so success stays reachable).
@@ -121,6 +122,10 @@ class Perturbation:
         if any(s in model.mat(i).name for s in SURFACES):
           tint = rng.uniform(0.1, 1.0, 3)
           model.mat_rgba[i, :3] = (1 - k / 4) * model.mat_rgba[i, :3] + (k / 4) * tint
+      for i in range(model.ngeom):   # surfaces coloured by their geom, not a material
+        if model.geom_matid[i] < 0 and any(s in model.geom(i).name for s in SURFACES):
+          tint = rng.uniform(0.1, 1.0, 3)
+          model.geom_rgba[i, :3] = (1 - k / 4) * model.geom_rgba[i, :3] + (k / 4) * tint
 
   def observe(self, obs: dict, rng: np.random.Generator) -> dict:
     if self.axis != "noise" or not self.level:

@@ -13,15 +13,8 @@ step() {  # step SECONDS command...
   echo "=== $*"; timeout "$need" "$@" 2>&1 | grep -v "^WARNING: All log messages" | tail -n 20
 }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
-# Inference (2026-12-13 H100 profile: rolled scans copy each layer's weights out of the stack,
-# 7.5 ms of prefill and 14.7 ms of the loop; unrolled flow loop busy 2.3 ms/step at M=32):
-# slice-free GEMMs on the rolled scans, then cuBLAS instead of Triton for the unrolled loop.
-step 330 python -m experiments.bench_infer --calls 40 --trace /tmp/trace --out "$OUT/infer.jsonl" \
-  --variants "xla_gpu_enable_dynamic_slice_fusion=true" \
-             "unroll=30 xla_gpu_enable_dynamic_slice_fusion=true" \
-             "unroll=30 flow_unroll=1 xla_gpu_enable_triton_gemm=false"
-# Train on this card: the best measured setting (H200: B16 54.6% MFU) and a larger batch.
-for b in 16 24; do
-  step 130 python -m experiments.bench_train --layers 8 --remat dots_no_batch --batch $b \
-    --steps 6 --out "$OUT/train.jsonl"
-done
+# Inference with every command-buffer type XLA has (CUDA graphs, loops as conditional nodes)
+# against the defaults, rolled (fast compile) then with unrolled layer scans.
+CB=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL
+step 300 python -m experiments.bench_infer --calls 30 --trace /tmp/trace --out "$OUT/infer.jsonl" \
+  --variants "" "xla_gpu_enable_command_buffer=$CB" "unroll=30" "unroll=30 xla_gpu_enable_command_buffer=$CB"

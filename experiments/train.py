@@ -29,7 +29,7 @@ from tensorboardX import SummaryWriter
 
 from checkpoints.manager import TrainCheckpointer
 from checkpoints.params_io import restore_model
-from experiments import embedded, flops, loop
+from experiments import embedded, flops, loop, open_loop
 from input_pipeline import assemble, pipeline, stand_ins
 from input_pipeline.window import WindowConfig
 from sharding import distributed, mesh as mesh_lib, partition, rules as rules_lib
@@ -66,6 +66,10 @@ class Experiment:
   init_from: str | None = None
   peak_flops: float = 0.0               # per device, for MFU; 0: not reported
   eval_flow_steps: int = 10
+  # Closed-loop check after training (simulation suite, held-out seeds, against random).
+  closed_loop_tasks: tuple[str, ...] = ()
+  closed_loop_episodes: int = 4
+  closed_loop_max_steps: int = 120
   descriptor_every: int = 0             # one sample in N carries a 4D teacher descriptor
   # Multi-process start (else WAM_COORDINATOR / WAM_NUM_PROCESSES / WAM_PROCESS_ID, or JAX's
   # cluster detection): one process per host; each reads only its share of every batch.
@@ -83,10 +87,13 @@ def _posttrain(epochs: float, rtc: int = 0, **kw) -> Experiment:
 
 PRESETS: dict[str, tuple[str, Experiment]] = {
     "demo": ("Tiny model on the embedded dataset, CPU, a few minutes: `python -m "
-             "experiments.train demo`. Builds the data, trains 300 steps at batch 8 and "
-             "prints a falling loss, checkpoints in runs/demo and the open-loop action error.",
+             "experiments.train demo`. Builds the data (Meta-World expert demonstrations + "
+             "generated bimanual/UMI episodes), trains 300 steps at batch 8 and prints a falling "
+             "loss, checkpoints in runs/demo, the open-loop action error per component group, "
+             "and closed-loop success on two held-out-seed tasks against the random policy.",
              Experiment(optim=configs.OptimConfig(learning_rate=2e-3, total_steps=300,
-                                                  warmup_fraction=0.05))),
+                                                  warmup_fraction=0.05),
+                        closed_loop_tasks=("button-press-topdown-v3", "drawer-open-v3"))),
     "pretrain-phase1": ("wam-5b pretraining without L_4D (paper Table 4): AdamW 5e-5, wd 1e-2, "
                         "5% warm-up + cosine, batch 16 per device, 235K steps: `python -m "
                         "experiments.train pretrain-phase1 --shards ... --init-from runs/wam5b-init`.",
@@ -149,15 +156,54 @@ def initial_model(exp: Experiment, cfg: configs.ModelConfig) -> WorldActionModel
   return nnx.jit(lambda: WorldActionModel(cfg, rngs=nnx.Rngs(exp.seed)))()
 
 
-def open_loop_error(state, batch, rng, flow_steps: int) -> dict[str, float]:
-  """Masked RMSE of the sampled chunk against the data chunk (normalised space)."""
-  model = state.model()
-  chunk = inference.sample_actions(model, inference.prefill(model, observation(batch)), rng,
-                                   num_steps=flow_steps)
-  m = np.asarray(batch["action_mask"], np.float64)
-  a = np.asarray(batch["actions"], np.float64)
-  err = np.sqrt(np.sum(m * (np.asarray(chunk) - a) ** 2) / m.sum())
-  return {"eval/action_rmse": float(err), "eval/action_rms": float(np.sqrt(np.sum(m * a ** 2) / m.sum()))}
+def make_contexts(exp: Experiment, cfg: configs.ModelConfig, shards) -> assemble.Contexts:
+  contexts = assemble.Contexts(
+      assemble.ContextSpec.of(cfg), shards, Path(exp.data_root) / "cache",
+      text=stand_ins.text_encoder(cfg.t5_len, cfg.text_dim),
+      vlm=stand_ins.vlm_encoder(cfg.vlm_len, cfg.vlm_dim, cfg.latent_channels),
+      teacher=stand_ins.descriptor_teacher(cfg.descriptor_dim),
+      descriptor_every=exp.descriptor_every)
+  contexts.fill_text()
+  return contexts
+
+
+def held_out_open_loop(exp: Experiment, model: WorldActionModel, it: pipeline.DataIterator,
+                       contexts: assemble.Contexts, batches: int = 1) -> dict[str, float]:
+  """Open-loop error (`experiments.open_loop`: overall, per component group, per horizon
+  step; normalised space) on `batches` held-out batches: windows drawn with a sampler seed no
+  training step used."""
+  held_out = dataclasses.replace(it.cfg, seed=exp.seed + 10_007, worker_count=0)
+  data = pipeline.DataIterator(held_out)
+  parts = {"chunk": [], "actions": [], "action_mask": []}
+  for i in range(batches):
+    batch = contexts(next(data))
+    parts["chunk"].append(np.asarray(inference.sample_actions(
+        model, inference.prefill(model, observation(batch)), jax.random.key(exp.seed + 1 + i),
+        num_steps=exp.eval_flow_steps)))
+    parts["actions"].append(batch["actions"])
+    parts["action_mask"].append(batch["action_mask"])
+  data.close()
+  chunk, a, m = (np.concatenate(parts[k]) for k in ("chunk", "actions", "action_mask"))
+  rms = float(np.sqrt(np.sum(m * a.astype(np.float64) ** 2) / m.sum()))
+  return dict(open_loop.errors(chunk, a, m), **{"eval/action_rms": rms})
+
+
+def experiment_from_json(d: dict) -> Experiment:
+  """The Experiment a checkpoint's metadata recorded (nested configs rebuilt, lists as tuples)."""
+  tup = lambda x: {k: tuple(v) if isinstance(v, list) else v for k, v in x.items()}
+  return Experiment(**dict(tup(d), loss=configs.LossConfig(**tup(d["loss"])),
+                           optim=configs.OptimConfig(**tup(d["optim"]))))
+
+
+def closed_loop_eval(exp: Experiment) -> dict[str, float]:
+  """Success of the final checkpoint and of the random policy on held-out seeds."""
+  from experiments import evaluate  # MuJoCo only when asked
+  rows = evaluate.main(evaluate.Args(
+      policies=(exp.workdir, "random"), tasks=exp.closed_loop_tasks,
+      episodes=exp.closed_loop_episodes, max_steps=exp.closed_loop_max_steps, record=1,
+      flow_steps=(exp.eval_flow_steps,), out=str(Path(exp.workdir) / "eval"), seed=exp.seed))
+  rate = lambda pol: float(np.mean([r["success"] for r in rows if r["policy"] == pol]))
+  return {"closed_loop/success": rate(exp.workdir), "closed_loop/random_success": rate("random")}
 
 
 def main(exp: Experiment) -> dict:
@@ -171,14 +217,7 @@ def main(exp: Experiment) -> dict:
   # The schedule spans the run; a preset's longer schedule (phase 1 of 245K steps) is kept.
   optim = dataclasses.replace(exp.optim, total_steps=(
       steps if exp.epochs is not None else max(exp.optim.total_steps, steps)))
-  spec = assemble.ContextSpec.of(cfg)
-  contexts = assemble.Contexts(
-      spec, it.shards, Path(exp.data_root) / "cache",
-      text=stand_ins.text_encoder(cfg.t5_len, cfg.text_dim),
-      vlm=stand_ins.vlm_encoder(cfg.vlm_len, cfg.vlm_dim, cfg.latent_channels),
-      teacher=stand_ins.descriptor_teacher(cfg.descriptor_dim),
-      descriptor_every=exp.descriptor_every)
-  contexts.fill_text()
+  contexts = make_contexts(exp, cfg, it.shards)
 
   model = initial_model(exp, cfg)
   state = train.create_train_state(model, optim)
@@ -235,12 +274,14 @@ def main(exp: Experiment) -> dict:
   ckpt.wait()
   contexts.flush()
   ev = {}
-  if jax.process_count() == 1:  # held-out windows: a sampler seed no training step used
-    held_out = dataclasses.replace(it.cfg, seed=exp.seed + 10_007, worker_count=0)
-    ev = open_loop_error(state, contexts(next(pipeline.DataIterator(held_out))),
-                         jax.random.key(exp.seed + 1), exp.eval_flow_steps)
+  if jax.process_count() == 1:
+    ev = held_out_open_loop(exp, state.model(), it, contexts)
+  if exp.closed_loop_tasks and jax.process_count() == 1:
+    ev.update(closed_loop_eval(exp))
   for k, v in ev.items():
-    tb.add_scalar(k, v, steps)
+    for h, x in (enumerate(v) if isinstance(v, list) else [(None, v)]):
+      if np.isfinite(x):  # a group the embodiments lack (e.g. hand) is NaN
+        tb.add_scalar(k if h is None else f"{k}/{h:02d}", x, steps)
   tb.close()
   losses = [h["loss/total"] for h in history]
   k = max(1, min(20, len(losses) // 5))
@@ -254,7 +295,8 @@ def main(exp: Experiment) -> dict:
   table.add_column("metric")
   table.add_column("value", justify="right")
   for key, v in summary.items():
-    table.add_row(key, f"{v:.4f}" if isinstance(v, float) else str(v))
+    if not isinstance(v, list) and not (isinstance(v, float) and np.isnan(v)):
+      table.add_row(key, f"{v:.4f}" if isinstance(v, float) else str(v))
   console.print(table)
   (workdir / "summary.json").write_text(json.dumps(summary, indent=1))
   ckpt.close()

@@ -233,6 +233,17 @@ register(Embodiment(
     (Copy((0, 3), "left_eef", scale=0.01), Gripper((3, 4), "left_gripper", closed=1.0, open=-1.0)),
     fps=80))
 
+# Simulated ALOHA (envs/aloha_suite.py): per arm gripper pose pos (3) + quat wxyz (4) + opening
+# 0..1; action = the absolute target pose (mocap) in the same layout.
+_aloha_sim = lambda kind: tuple(
+    f for side, o in (("left", 0), ("right", 8))
+    for f in (kind((o, o + 3), (o + 3, o + 7), "quat_wxyz", f"{side}_eef"),
+              Gripper((o + 7, o + 8), f"{side}_gripper", 0.0, 1.0)))
+register(Embodiment(
+    "aloha_sim", "robot", ("observation.state",), 16, _aloha_sim(Pose),
+    ("observation.images.top", "observation.images.left_wrist", "observation.images.right_wrist"),
+    ("action",), 16, _aloha_sim(TargetPose), fps=50))
+
 # UMI, bimanual: per gripper pose pos (3) + rotvec (3) + openness (0..1); actions from t+1.
 register(Embodiment(
     "umi", "umi", ("observation.state",), 14,

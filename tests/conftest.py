@@ -42,3 +42,14 @@ def tiny_batch(tiny_cfg):
 def rel_err(a, b) -> float:
   a, b = jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
   return float(jnp.max(jnp.abs(a - b)) / (jnp.max(jnp.abs(b)) + 1e-12))
+
+
+@pytest.fixture(scope="session")
+def embedded_root(tmp_path_factory):
+  """The README main job's embedded dataset (Meta-World demos + generated), built once."""
+  from experiments import embedded
+  cfg = configs.get("tiny")
+  root = tmp_path_factory.mktemp("embedded")
+  embedded.build(root, cfg.canvas_height, cfg.canvas_width, cfg.latent_channels, cfg.vae_stride,
+                 progress=False)
+  return str(root)

@@ -4,6 +4,7 @@ import pytest
 
 import wam_jax
 from wam_jax import configs
+from wam_jax.params import count_params
 
 WAN22_TI2V_5B = 4_999_787_712
 
@@ -47,3 +48,11 @@ def test_presets_are_frozen_and_validated():
     configs.get("tiny", student_block=9)
   with pytest.raises(ValueError, match="head_dim"):
     configs.get("tiny", video_dim=65)
+
+
+def test_serving_preset_only_changes_execution():
+  base, serve = configs.get("wam-5b"), configs.get("wam-5b-serve")
+  assert serve.inference_unroll == serve.num_layers and serve.flow_unroll
+  same = lambda c: dataclasses.replace(c, name="x", inference_unroll=1, flow_unroll=False)
+  assert same(serve) == same(base)                # parameters and layout identical
+  assert count_params(serve) == count_params(base)

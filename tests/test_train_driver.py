@@ -26,9 +26,9 @@ def test_presets_are_documented_and_build():
 
 
 @pytest.fixture(scope="module")
-def small(tmp_path_factory):
+def small(tmp_path_factory, embedded_root):
   root = tmp_path_factory.mktemp("driver")
-  return train_entry.Experiment(data_root=str(root / "data"), global_batch=4, steps=12,
+  return train_entry.Experiment(data_root=embedded_root, global_batch=4, steps=12,
                                 optim=configs.OptimConfig(learning_rate=2e-3, total_steps=12),
                                 save_every=6, log_every=3, eval_flow_steps=2,
                                 workdir=str(root / "a"))
@@ -74,6 +74,12 @@ def test_resume_continues_bit_exactly(small, tmp_path):
   assert first["trained_steps"] == 6 and rest["trained_steps"] == 6
   assert first["loss_history"] + rest["loss_history"] == straight["loss_history"]
   assert rest["eval/action_rmse"] == straight["eval/action_rmse"]
+  # The evaluation CLI's open loop on the saved checkpoint reproduces the driver's numbers.
+  from experiments import evaluate
+  ol = evaluate.open_loop(small.workdir, batches=1)
+  assert ol["eval/action_rmse"] == pytest.approx(straight["eval/action_rmse"], rel=1e-5)
+  assert ol["eval/rmse/eef"] == pytest.approx(straight["eval/rmse/eef"], rel=1e-5)
+  assert len(ol["eval/rmse_by_step"]) == 32 and np.isnan(ol["eval/rmse/hand"])
 
 
 def test_init_from_a_params_checkpoint(tmp_path):

@@ -183,6 +183,14 @@ def _wam_5b() -> ModelConfig:
   return ModelConfig()
 
 
+def _wam_5b_serve() -> ModelConfig:
+  """wam-5b for latency: layer scans and the Euler loop unrolled, so each layer's weights are
+  read in place rather than copied out of the stack every step (H100 bf16: prefill + 10 steps
+  45.2 ms vs 73.1 ms rolled), for ~4 min of compile instead of ~15 s. Same parameters."""
+  return dataclasses.replace(_wam_5b(), name="wam-5b-serve", inference_unroll=30,
+                             flow_unroll=True)
+
+
 def _tiny() -> ModelConfig:
   """Same structure at test size: 4 MoT blocks, widths 128/64, a 64x96 canvas (6 tokens/frame).
 
@@ -200,7 +208,7 @@ def _tiny() -> ModelConfig:
       student_heads=2, student_ffn_dim=64, dtype="float32", remat="none")
 
 
-PRESETS = {"wam-5b": _wam_5b, "tiny": _tiny}
+PRESETS = {"wam-5b": _wam_5b, "wam-5b-serve": _wam_5b_serve, "tiny": _tiny}
 
 
 def with_layers(cfg: ModelConfig, layers: int) -> ModelConfig:

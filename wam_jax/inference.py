@@ -30,7 +30,7 @@ def sample_fn(graphdef, params, cache: Mapping[str, jax.Array], rng: jax.Array, 
   hold = (jnp.arange(t)[None] < jnp.broadcast_to(prefix_len, (b,))[:, None])[..., None]
   prefix = jnp.zeros(mask.shape, jnp.float32) if prefix is None else prefix.astype(jnp.float32)
   sigmas = jnp.linspace(1.0, 0.0, num_steps + 1)
-  x = jnp.where(hold, prefix, jax.random.normal(rng, mask.shape, jnp.float32))
+  x = jnp.where(hold, prefix, _noise(rng, mask.shape))
 
   def step(i, x):
     sigma = jnp.where(hold[..., 0], 0.0, sigmas[i])
@@ -45,6 +45,14 @@ def sample_fn(graphdef, params, cache: Mapping[str, jax.Array], rng: jax.Array, 
   return x * mask
 
 
+def _noise(rng: jax.Array, shape) -> jax.Array:
+  """One key for the batch, or one key per row ([B] keys: a row's noise is independent of
+  what else is in the batch, so batched evaluation equals one-by-one evaluation)."""
+  if rng.ndim == 1:
+    return jax.vmap(lambda k: jax.random.normal(k, shape[1:], jnp.float32))(rng)
+  return jax.random.normal(rng, shape, jnp.float32)
+
+
 _prefill_jit = jax.jit(prefill_fn, static_argnums=0)
 _sample_jit = jax.jit(sample_fn, static_argnums=0, static_argnames=("num_steps",))
 
@@ -57,7 +65,7 @@ def prefill(model: WorldActionModel, observation: Mapping[str, jax.Array]) -> di
 def sample_actions(model: WorldActionModel, cache: Mapping[str, jax.Array], rng: jax.Array,
                    num_steps: int = 10, prefix: jax.Array | None = None,
                    prefix_len: int | jax.Array = 0) -> jax.Array:
-  """[B, H_a, 80] normalized canonical chunk (masked dims zero)."""
+  """[B, H_a, 80] normalized canonical chunk (masked dims zero); `rng` is one key or [B] keys."""
   graphdef, params = nnx.split(model)
   return _sample_jit(graphdef, params, dict(cache), rng, prefix,
                      jnp.asarray(prefix_len, jnp.int32), num_steps=num_steps)
