@@ -2,13 +2,13 @@
 
 The arms are driven in end-effector space as in ACT's scripted data collection: each gripper
 link is welded to a mocap body whose pose is the action, and the fingers are position
-actuated. Native state and action (16-D) are, per arm (left, then right), the gripper-link
-position (3, m) and orientation (quaternion wxyz, 4) — the mocap target for actions — and
-the gripper opening normalised to 0 (closed) .. 1 (open); states are gripper-link poses
-mapped through the weld's fixed offset, so that a held action equals the state at rest.
-Control runs at 50 Hz (10 physics substeps of 2 ms), ACT's rate. gym-aloha's shipped weld is soft (1/10 scripted transfers succeed); it is
-stiffened here (solref 0.005, solimp 0.95/0.99), which makes the scripted expert reliable.
-Success is gym-aloha's top reward: the cube touches the left gripper and not the table.
+actuated. Native state and action (16-D) are, per arm (left, then right), a pose — position
+(3, m) and quaternion wxyz (4) — and the gripper opening, 0 (closed) .. 1 (open). Actions
+are mocap targets; states are gripper-link poses mapped through the weld's fixed offset, so
+a held action equals the state at rest. Control runs at ACT's 50 Hz (10 physics substeps of
+2 ms). The shipped weld is soft (1/10 scripted transfers succeed); stiffened here (solref
+0.005, solimp 0.95/0.99) the scripted expert succeeds on 18/20 seeds. Success: the cube
+touches the left fingers, not the right ones and not the table.
 """
 
 from __future__ import annotations
