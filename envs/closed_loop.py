@@ -49,8 +49,10 @@ class Policy(Protocol):
 
 
 def run(make_env: Callable[[str], object], specs: Sequence[EpisodeSpec], policy: Policy,
-        replan_every: int = 8, max_steps: int | None = None, record: bool = False) -> list[Episode]:
-  """Roll out `specs` together; `record` keeps the views and every predicted chunk."""
+        replan_every: int = 8, max_steps: int | None = None,
+        record: bool | Callable[[EpisodeSpec], bool] = False) -> list[Episode]:
+  """Roll out `specs` together; `record` (or `record(spec)`, per episode) keeps the views and
+  every predicted chunk."""
   if replan_every < 1:
     raise ValueError(f"replan_every must be >= 1, got {replan_every}")
   k = min(replan_every, policy.horizon)
@@ -65,7 +67,8 @@ def run(make_env: Callable[[str], object], specs: Sequence[EpisodeSpec], policy:
   states = [[] for _ in range(n)]
   starts = [[] for _ in range(n)]
   chunks = [[] for _ in range(n)]
-  views = [{v: [] for v in o.get("views", {})} if record else {} for o in obs]
+  rec = [bool(record(s)) if callable(record) else bool(record) for s in specs]
+  views = [{v: [] for v in o.get("views", {})} if r else {} for o, r in zip(obs, rec)]
   chunk, executed = None, 0
   for t in range(int(limits.max())):
     if chunk is None or executed == k:
@@ -73,11 +76,11 @@ def run(make_env: Callable[[str], object], specs: Sequence[EpisodeSpec], policy:
       executed = 0
       for i in np.nonzero(live)[0]:
         starts[i].append(t)
-        if record:
+        if rec[i]:
           chunks[i].append(chunk[i])
     for i in np.nonzero(live)[0]:
       a = chunk[i, executed]
-      if record:
+      if rec[i]:
         for v, x in obs[i]["views"].items():
           views[i][v].append(x)
       actions[i].append(a)

@@ -20,6 +20,9 @@ import numpy as np  # noqa: E402
 
 from envs.perturb import Perturbation  # noqa: E402
 
+# Meta-World's experts warn on every call that their gains exceed the action box (clipped).
+warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
+
 ACTION_SCALE = 0.01  # metres of hand motion per unit of action (Meta-World's action_scale)
 
 

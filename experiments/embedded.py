@@ -27,8 +27,11 @@ LENGTH = (60, 100)
 VIEW_SIZE = (96, 128)
 
 
-def _sim_episodes() -> list[lerobot_write.Episode]:
+def _sim_episodes(progress: bool) -> list[lerobot_write.Episode]:
   from experiments import sim_demos  # MuJoCo only when the dataset is (re)built
+  if progress:
+    print(f"rendering expert demonstrations: {len(SIM_TASKS)} Meta-World tasks x "
+          f"{SIM_EPISODES} seeds (about a minute on 2 cores)", flush=True)
   episodes, failed = sim_demos.demos(sim_demos.Args(out="", tasks=SIM_TASKS, episodes=SIM_EPISODES,
                                                     height=VIEW_SIZE[0], width=VIEW_SIZE[1]))
   if failed:
@@ -53,7 +56,7 @@ def build(root, height: int, width: int, latent_channels: int, stride: int = 16,
   for seed, name in enumerate(names):
     emb = embodiments.get(name)
     if name == "metaworld_sawyer":
-      eps, fps = _sim_episodes(), emb.fps
+      eps, fps = _sim_episodes(progress), emb.fps
     else:
       eps, fps = synthetic.episodes(emb, SYNTHETIC[name], LENGTH, seed=seed, size=VIEW_SIZE), 15
     src = lerobot_write.write(root / "lerobot" / name, eps, fps=fps, version="v3.0", robot_type=name)

@@ -119,17 +119,18 @@ def main(a: Args) -> list[dict]:
         rows_before = len(rows)
         specs = [closed_loop.EpisodeSpec(task, embedded.HELD_OUT_SEED + i, p)
                  for task in tasks for i in range(a.episodes)]
+        keep = lambda s: (s.perturbation == Perturbation()
+                          and s.seed < embedded.HELD_OUT_SEED + a.record)
         t0 = time.perf_counter()
-        eps = closed_loop.run(env_cls, specs, policy, k, a.max_steps, record=a.record > 0)
+        eps = closed_loop.run(env_cls, specs, policy, k, a.max_steps, record=keep)
         wall = time.perf_counter() - t0
         for ep in eps:
           rows.append({"policy": pol, "flow_steps": f, "replan_every": k, "prefix": d,
                        "axis": p.axis, "level": p.level, "task": ep.spec.task,
                        "seed": ep.spec.seed, "success": int(ep.success), "steps": ep.steps,
                        "continuity": closed_loop.continuity_ratio(ep.actions, ep.plan_starts)})
-        if p == Perturbation():
-          recorded += [(f"{Path(pol).name}/f{f}-k{k}-d{d}/{e.spec.task}-{e.spec.seed}", e)
-                       for e in eps if e.spec.seed < embedded.HELD_OUT_SEED + a.record]
+        recorded += [(f"{Path(pol).name}/f{f}-k{k}-d{d}/{e.spec.task}-{e.spec.seed}", e)
+                     for e in eps if keep(e.spec)]
         ok = sum(r["success"] for r in rows[rows_before:])
         print(f"{pol} f={f} k={k} d={d} {p.label()} {tasks}: {ok}/{len(eps)} in {wall:.1f}s",
               flush=True)
