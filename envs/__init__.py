@@ -3,7 +3,12 @@
 Two suites with one interface (`reset(seed, perturbation)`, `step(action)`, `expert()`,
 `check_success()`, `instruction`, `task.max_steps`, `close()`), and per suite module the
 constants a policy needs: EMBODIMENT, VIEWS, VIEW_KEYS, ACTION_LOW / ACTION_HIGH, TASKS.
+Rendering is offscreen through EGL; the choice must precede any `import mujoco`.
 """
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def suite_of(task: str):

@@ -61,20 +61,22 @@ def _assets() -> Path:
   return Path(gym_aloha.__file__).parent / "assets"
 
 
-def _quat_about(axis, degrees: float) -> np.ndarray:
-  h = np.deg2rad(degrees) / 2
-  return np.concatenate([[np.cos(h)], np.sin(h) * np.asarray(axis, float)])
+def _quat(axis=None, degrees: float = 0.0) -> np.ndarray:
+  q = np.array([1.0, 0, 0, 0])
+  if axis is not None:
+    mujoco.mju_axisAngle2Quat(q, np.asarray(axis, float), np.deg2rad(degrees))
+  return q
 
 
-def _qconj(q):
-  return np.array([q[0], -q[1], -q[2], -q[3]])
-
-
-def _qmul(a, b):
-  w1, x1, y1, z1 = a
-  w2, x2, y2, z2 = b
-  return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                   w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+def _qmul(a, b, conj_a: bool = False) -> np.ndarray:
+  """a * b (or conj(a) * b), wxyz, through MuJoCo's own quaternion routines."""
+  if conj_a:
+    na = np.zeros(4)
+    mujoco.mju_negQuat(na, a)
+    a = na
+  out = np.zeros(4)
+  mujoco.mju_mulQuat(out, np.asarray(a, float), np.asarray(b, float))
+  return out
 
 
 class AlohaTask:
@@ -101,7 +103,7 @@ class AlohaTask:
     self._tool = None
     self.reset(0)
     self._tool = [(self.data.xmat[b].reshape(3, 3).T @ (self.data.mocap_pos[i] - self.data.xpos[b]),
-                   _qmul(_qconj(self.data.xquat[b]), self.data.mocap_quat[i]))
+                   _qmul(self.data.xquat[b], self.data.mocap_quat[i], conj_a=True))
                   for i, b in enumerate(self._links)]
 
   # ---- episode -------------------------------------------------------------------------
@@ -165,12 +167,12 @@ class AlohaTask:
     the cube's start position). Returns a policy of the step index it is called at."""
     s0 = self.observation()["state"]              # the settled start, in the action's frame
     box, meet = self.box_start, np.array([0.0, 0.5, 0.25])
-    pick = _qmul(s0[11:15], _quat_about([0, 1, 0], -60))
-    meet_left = _quat_about([1, 0, 0], 90)
+    pick = _qmul(s0[11:15], _quat([0, 1, 0], -60))
+    meet_left = _quat([1, 0, 0], 90)
     left = [(0, s0[:3], s0[3:7], 0), (50, meet + [-0.1, 0, -0.02], meet_left, 1),
             (130, meet + [0.02, 0, -0.02], meet_left, 1), (155, meet + [0.02, 0, -0.02], meet_left, 0),
-            (180, meet + [-0.1, 0, -0.02], np.array([1.0, 0, 0, 0]), 0),
-            (200, meet + [-0.1, 0, -0.02], np.array([1.0, 0, 0, 0]), 0)]
+            (180, meet + [-0.1, 0, -0.02], _quat(), 0),
+            (200, meet + [-0.1, 0, -0.02], _quat(), 0)]
     right = [(0, s0[8:11], s0[11:15], 0), (45, box + [0, 0, 0.08], pick, 1),
              (65, box + [0, 0, -0.015], pick, 1), (85, box + [0, 0, -0.015], pick, 0),
              (100, meet + [0.05, 0, 0], pick, 0), (110, meet, pick, 0), (155, meet, pick, 1),

@@ -116,6 +116,21 @@ def continuity_ratio(actions: np.ndarray, plan_starts: Sequence[int]) -> float:
   return float(step[boundary].mean() / max(step[~boundary].mean(), 1e-12))
 
 
+class StepPolicy:
+  """A per-step function of one observation as a policy (one action per plan)."""
+
+  horizon = 1
+
+  def __init__(self, fn):
+    self.fn = fn
+
+  def reset(self, envs, specs):
+    pass
+
+  def plan(self, obs, live, executed):
+    return np.stack([np.asarray(self.fn(o), np.float32) for o in obs])[:, None]
+
+
 class ExpertPolicy:
   """The environment's scripted expert, one action per plan (it reacts every step)."""
 

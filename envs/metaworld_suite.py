@@ -140,19 +140,12 @@ class SawyerTask:
 
 
 def rollout(env: SawyerTask, seed: int, policy=None, max_steps: int | None = None,
-            stop_on_success: bool = True, perturbation: Perturbation = Perturbation()) -> dict:
-  """One episode: arrays of states, actions, views; `policy=None` runs the expert."""
-  obs = env.reset(seed, perturbation)
-  policy = policy or env.expert()
-  states, actions, views = [], [], {v: [] for v in VIEWS} if env.render_views else {}
-  for _ in range(max_steps or env.task.max_steps):
-    a = np.asarray(policy(obs), np.float32)
-    states.append(obs["state"])
-    actions.append(a)
-    for v in views:
-      views[v].append(obs["views"][v])
-    obs = env.step(a)
-    if env.success and stop_on_success:
-      break
-  return {"state": np.stack(states), "action": np.stack(actions), "success": env.success,
-          "views": {v: np.stack(x) for v, x in views.items()}, "steps": len(actions)}
+            perturbation: Perturbation = Perturbation()) -> dict:
+  """One episode on `env` (the lockstep runner with one episode): arrays of states, actions,
+  views; `policy(obs) -> action`, or the expert when None."""
+  from envs import closed_loop
+  pol = closed_loop.ExpertPolicy() if policy is None else closed_loop.StepPolicy(policy)
+  ep = closed_loop.run(lambda _: env, [closed_loop.EpisodeSpec(env.task.name, seed, perturbation)],
+                       pol, 1, max_steps, record=env.render_views)[0]
+  return {"state": ep.states, "action": ep.actions, "success": ep.success, "views": ep.views,
+          "steps": ep.steps}

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import zlib
 
+import mujoco
 import numpy as np
 
 AXES = ("camera", "robot_init", "language", "light", "texture", "noise", "layout")
@@ -32,13 +33,6 @@ SURFACES = ("table", "floor", "wall")  # material-name fragments the texture axi
 def _unit(rng: np.random.Generator, n: int = 3) -> np.ndarray:
   v = rng.standard_normal(n)
   return v / np.linalg.norm(v)
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-  w1, x1, y1, z1 = a
-  w2, x2, y2, z2 = b
-  return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                   w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,17 +94,16 @@ class Perturbation:
       for name in cameras:
         cam = model.camera(name)
         move = _unit(rng) * 0.025 * k
-        angle = np.deg2rad(4.0 * k)
-        turn = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * _unit(rng)])
+        turn, r = np.zeros(4), np.zeros(9)
+        mujoco.mju_axisAngle2Quat(turn, _unit(rng), np.deg2rad(4.0 * k))
+        mujoco.mju_quat2Mat(r, turn)
         cam.pos[:] = cam.pos + move
-        cam.quat[:] = _quat_mul(turn, cam.quat)
+        quat = np.zeros(4)
+        mujoco.mju_mulQuat(quat, turn, cam.quat)
+        cam.quat[:] = quat
         # Tracking cameras are placed from their initial world-frame offset and orientation.
-        w, x, y, z = turn
-        r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
         model.cam_pos0[cam.id] = model.cam_pos0[cam.id] + move
-        model.cam_mat0[cam.id] = (r @ model.cam_mat0[cam.id].reshape(3, 3)).reshape(-1)
+        model.cam_mat0[cam.id] = (r.reshape(3, 3) @ model.cam_mat0[cam.id].reshape(3, 3)).reshape(-1)
     elif self.axis == "light":
       for i in range(model.nlight):
         model.light_diffuse[i] *= max(0.0, 1.0 - 0.2 * k)

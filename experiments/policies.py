@@ -28,10 +28,6 @@ from wam_jax import configs, inference, train
 from wam_jax.model import WorldActionModel
 
 
-def _tuples(d: dict) -> dict:
-  return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-
-
 def load_checkpoint(workdir: str, step: int | None = None):
   """(model, meta) from a training workdir's latest (or given) checkpoint."""
   ckpt = TrainCheckpointer(str(Path(workdir) / "checkpoints"))
@@ -39,8 +35,9 @@ def load_checkpoint(workdir: str, step: int | None = None):
   if step is None:
     raise FileNotFoundError(f"no checkpoint in {workdir}/checkpoints")
   meta = ckpt.read_meta(step)
-  cfg = configs.ModelConfig(**_tuples(meta["config"]["model"]))
-  optim = configs.OptimConfig(**_tuples(meta["config"]["experiment"]["optim"]))
+  from experiments import train as train_entry  # the recorded Experiment, rebuilt
+  cfg = configs.ModelConfig(**train_entry.json_tuples(meta["config"]["model"]))
+  optim = train_entry.experiment_from_json(meta["config"]["experiment"]).optim
   target = jax.eval_shape(lambda: train.create_train_state(
       WorldActionModel(cfg, rngs=nnx.Rngs(0)), optim))
   state, meta = ckpt.restore(target, step)
@@ -75,7 +72,7 @@ class ModelPolicy:
     """`view_keys`: env view name -> the embodiment's view key (fixes the canvas order);
     `encoder`: (encode, fingerprint) of the latents the model was trained on."""
     cfg = self.cfg = model.config
-    self.model, self.stats, self.flow_steps = model, stats, flow_steps
+    self.stats = stats
     self.emb = embodiments.get(embodiment)
     order = {k: v for v, k in view_keys.items()}
     missing = [k for k in self.emb.views if k not in order]
@@ -86,15 +83,18 @@ class ModelPolicy:
     self.encode = (encoder or stand_ins.projection_encoder(cfg.latent_channels, cfg.vae_stride))[0]
     self.text = stand_ins.text_encoder(cfg.t5_len, cfg.text_dim)[0]
     self.vlm = stand_ins.vlm_encoder(cfg.vlm_len, cfg.vlm_dim, cfg.latent_channels)[0]
-    self.horizon, self.prefix_len, self.seed = cfg.action_horizon, prefix_len, seed
+    self.horizon, self.prefix_len = cfg.action_horizon, prefix_len
     if not 0 <= prefix_len < self.horizon:
       raise ValueError(f"prefix_len {prefix_len} must be in [0, {self.horizon})")
     self.recent_offset = WindowConfig().recent_offset
     self.action_mask = np.broadcast_to(self.emb.action_mask, (self.horizon, cfg.canonical_dim))
     graphdef, params = nnx.split(model)
     self._prefill = jax.jit(lambda p, o: inference.prefill_fn(graphdef, p, o))
-    self._sample = jax.jit(lambda p, c, r, x, n: inference.sample_fn(
-        graphdef, p, c, r, x, n, num_steps=flow_steps))
+    base = jax.random.key(seed)
+    # One noise key per episode and plan, derived inside the jitted call (no per-row dispatch).
+    self._sample = jax.jit(lambda p, c, ids, x, n: inference.sample_fn(
+        graphdef, p, c, jax.vmap(lambda i: jax.random.fold_in(base, i))(ids), x, n,
+        num_steps=flow_steps))
     self._params = params
 
   @classmethod
@@ -145,10 +145,9 @@ class ModelPolicy:
     if self.prefix_len and self._last is not None:
       d = min(self.prefix_len, h - executed)
       prefix[:, :d] = self._last[:, executed:executed + d]
-    keys = jnp.stack([jax.random.fold_in(jax.random.key(self.seed), s.seed * 100_003 + self._plans)
-                      for s in self._specs])
+    ids = np.array([s.seed * 100_003 + self._plans for s in self._specs], np.uint32)
     cache = self._prefill(self._params, batch)
-    chunk = np.asarray(self._sample(self._params, cache, keys, jnp.asarray(prefix),
+    chunk = np.asarray(self._sample(self._params, cache, ids, jnp.asarray(prefix),
                                     jnp.asarray(d, jnp.int32)))
     self._last, self._plans = chunk, self._plans + 1
     canonical = normalization.unnormalize(chunk, self.stats.action, self.stats.mode)

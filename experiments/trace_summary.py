@@ -59,8 +59,9 @@ def summarize(path: str, calls: int = 1, top: int = 10) -> dict:
 
 
 def hlo_stats(compiled) -> dict:
-  """Op counts of a compiled executable's optimized HLO: what launches, what loops."""
+  """Op counts of a compiled executable's optimized HLO: what launches, what loops. (Command
+  buffers are formed after HLO, so they do not show here; the trace shows their effect.)"""
   text = compiled.as_text()
   count = lambda s: text.count(s)
   return {"fusions": count(" fusion("), "custom_calls": count(" custom-call("),
-          "whiles": count(" while("), "command_buffers": count("command_buffer")}
+          "whiles": count(" while(")}
