@@ -16,7 +16,7 @@ import os
 import numpy as np
 from flax import nnx
 
-from wam_jax import param_io, wan_weights
+from wam_jax import param_io, serving, wan_weights
 from wam_jax.configs import ModelConfig
 
 
@@ -33,6 +33,7 @@ def _torch_name(path: tuple) -> tuple[str, bool]:
 
 def _torch_entries(model):
   """(torch key, transpose?, variable, layer or None) for every parameter of `model`."""
+  serving.refuse(model, "exported")
   for path, var in nnx.to_flat_state(nnx.state(model, nnx.Param)):
     if path[0] == "blocks":
       for i in range(var.get_value().shape[0]):

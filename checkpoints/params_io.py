@@ -13,11 +13,13 @@ import jax
 import orbax.checkpoint as ocp
 from flax import nnx
 
+from wam_jax import serving
 from wam_jax.configs import ModelConfig
 from wam_jax.model import WorldActionModel
 
 
 def save_params(model: WorldActionModel, path: str) -> str:
+  serving.refuse(model, "checkpointed")
   path = os.path.abspath(path)
   with ocp.StandardCheckpointer() as ckpt:
     ckpt.save(path, nnx.state(model, nnx.Param).to_pure_dict())

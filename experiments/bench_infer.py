@@ -1,12 +1,15 @@
 """Full-size cached inference latency at batch 1 in bf16: prefill, action steps, total.
 
     python -m experiments.bench_infer --steps 10 --calls 60
-    python -m experiments.bench_infer --variants "" "unroll=30 flow_unroll=1" \
-        "unroll=30 flow_unroll=1 xla_gpu_graph_min_graph_size=1" --trace /tmp/trace
+    python -m experiments.bench_infer --variants "" "serve=1" "serve=1 instruction=1" \
+        "serve=1 flow_unroll=1 loop_impl=xla xla_gpu_graph_min_graph_size=1" --trace /tmp/trace
 
 Parameters are built once and cast to bf16 (inference reads them once per call); each
-variant (space-separated `key=value`: `unroll`, `flow_unroll`, or an `xla_*` compiler
-option for that compile alone) is compiled and timed against the same weights. Reports
+variant is compiled and timed against the same weights. A variant is space-separated
+`key=value`: `unroll` (layer-scan unroll), `flow_unroll`, `serve` (the `serving.prepare`
+layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
+`instruction` (prefill with the episode's cached instruction K/V), `loop_impl` (attention
+implementation of the action loop alone), or an `xla_*` compiler option for that compile. Reports
 p50/p99 over `--calls` timed calls after warm-up, each blocked on, next to its floors: weight
 bytes over the measured copy bandwidth and FLOPs over the measured matmul rate. `--trace`
 profiles each variant and adds device busy time and the top kernels to its row.
@@ -26,7 +29,7 @@ import tyro
 from flax import nnx
 
 from experiments import benchlog, flops, trace_summary
-from wam_jax import configs, inference
+from wam_jax import configs, inference, serving
 from wam_jax.batch import example_batch, observation
 from wam_jax.model import WorldActionModel
 from wam_jax.params import count_params
@@ -50,9 +53,12 @@ def pct(xs, q):
   return round(1e3 * float(np.percentile(xs, q)), 2)
 
 
-def parse_variant(text: str) -> tuple[dict, dict]:
-  """"unroll=30 flow_unroll=1 xla_flag=v" -> (config overrides, compiler options)."""
-  overrides, options = {}, {}
+VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "instruction", "loop_impl", "xla_*")
+
+
+def parse_variant(text: str) -> tuple[dict, dict, dict]:
+  """"serve=1 unroll=30 xla_flag=v" -> (config overrides, layout options, compiler options)."""
+  overrides, layout, options = {}, {"serve": False, "fuse": True, "instruction": False}, {}
   for item in text.split():
     key, _, value = item.partition("=")
     if key.startswith("xla_"):
@@ -61,28 +67,51 @@ def parse_variant(text: str) -> tuple[dict, dict]:
       overrides["inference_unroll"] = int(value)
     elif key == "flow_unroll":
       overrides["flow_unroll"] = bool(int(value))
+    elif key in ("serve", "fuse", "instruction"):
+      layout[key] = bool(int(value))
+    elif key == "loop_impl":
+      layout["loop_impl"] = value
     else:
-      raise ValueError(f"unknown variant key {key!r} in {text!r} (unroll, flow_unroll, xla_*)")
-  return overrides, options
+      raise ValueError(f"unknown variant key {key!r} in {text!r} ({', '.join(VARIANT_KEYS)})")
+  return overrides, layout, options
+
+
+def build_variant(cfg, params, overrides: dict, layout: dict):
+  """(prefill graphdef, loop graphdef, params) of one variant over the shared bf16 weights."""
+  vcfg = dataclasses.replace(cfg, **overrides)
+  loop_cfg = dataclasses.replace(vcfg, attention_impl=layout.get("loop_impl", vcfg.attention_impl))
+  graphdefs = []
+  for c in (vcfg, loop_cfg):
+    model = nnx.merge(nnx.split(nnx.eval_shape(lambda c=c: WorldActionModel(c, rngs=nnx.Rngs(0))))[0],
+                      params)
+    if layout["serve"]:
+      model = serving.prepare(model, fuse=layout["fuse"])
+    graphdef, vparams = nnx.split(model)
+    graphdefs.append(graphdef)
+  return graphdefs[0], graphdefs[1], vparams
 
 
 def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | None) -> dict:
-  overrides, options = parse_variant(variant)
+  overrides, layout, options = parse_variant(variant)
+  pre_def, loop_def, params = build_variant(cfg, params, overrides, layout)
   vcfg = dataclasses.replace(cfg, **overrides)
-  graphdef = nnx.split(nnx.eval_shape(lambda: WorldActionModel(vcfg, rngs=nnx.Rngs(0))))[0]
-  pre = jax.jit(lambda p, o: inference.prefill_fn(graphdef, p, o))
-  samp = jax.jit(lambda p, c, r: inference.sample_fn(graphdef, p, c, r, None, 0, num_steps=a.steps))
-  one = jax.jit(lambda p, c, r: inference.sample_fn(graphdef, p, c, r, None, 0, num_steps=1))
   obs, obs2 = obs_pair
-  t0 = time.perf_counter(); pre_c = pre.lower(params, obs).compile(options or None)
+  ins = None
+  if layout["instruction"]:  # once per episode, outside the timed calls
+    ins = jax.jit(lambda p, t: inference.instruction_fn(pre_def, p, t))(params, obs["t5_embedding"])
+  pre = jax.jit(lambda p, o, i: inference.prefill_fn(pre_def, p, o, i))
+  samp = jax.jit(lambda p, c, r: inference.sample_fn(loop_def, p, c, r, None, 0, num_steps=a.steps))
+  one = jax.jit(lambda p, c, r: inference.sample_fn(loop_def, p, c, r, None, 0, num_steps=1))
+  t0 = time.perf_counter(); pre_c = pre.lower(params, obs, ins).compile(options or None)
   c_pre = time.perf_counter() - t0
-  cache = pre_c(params, obs)
+  cache = pre_c(params, obs, ins)
   t0 = time.perf_counter(); samp_c = samp.lower(params, cache, jax.random.key(0)).compile(options or None)
   c_samp = time.perf_counter() - t0
   one_c = one.lower(params, cache, jax.random.key(0)).compile(options or None)
+  actions = np.asarray(samp_c(params, cache, jax.random.key(0)), np.float32)
 
   def call(i):
-    t0 = time.perf_counter(); c = pre_c(params, obs if i % 2 else obs2); jax.block_until_ready(c)
+    t0 = time.perf_counter(); c = pre_c(params, obs if i % 2 else obs2, ins); jax.block_until_ready(c)
     t1 = time.perf_counter(); x = samp_c(params, c, jax.random.key(i)); jax.block_until_ready(x)
     t2 = time.perf_counter(); y = one_c(params, c, jax.random.key(i)); jax.block_until_ready(y)
     return t1 - t0, t2 - t1, time.perf_counter() - t2
@@ -91,7 +120,7 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
   t_pre, t_samp, t_one = times.T
   counts = count_params(vcfg)
   nbytes = {k: 2 * counts[k] for k in ("video_expert", "action_expert")}  # bf16 weights
-  pf, sf = flops.prefill_flops(vcfg), flops.action_step_flops(vcfg)
+  pf, sf = flops.prefill_flops(vcfg, instruction_cached=layout["instruction"]), flops.action_step_flops(vcfg)
   floor_pre = max(nbytes["video_expert"] / a.bandwidth, pf / a.peak)
   floor_step = max(nbytes["action_expert"] / a.bandwidth, sf / a.peak)
   res = {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps, "variant": variant,
@@ -103,29 +132,44 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
          "floor_prefill_ms": round(1e3 * floor_pre, 2), "floor_step_ms": round(1e3 * floor_step, 3),
          "floor_total_ms": round(1e3 * (floor_pre + a.steps * floor_step), 2),
          "compile_prefill_s": round(c_pre, 1), "compile_loop_s": round(c_samp, 1),
-         "hlo_prefill": trace_summary.hlo_stats(pre_c), "hlo_loop": trace_summary.hlo_stats(samp_c)}
+         "hlo_prefill": trace_summary.hlo_stats(pre_c), "hlo_loop": trace_summary.hlo_stats(samp_c),
+         "actions": actions}
   if trace_dir:
     os.makedirs(trace_dir, exist_ok=True)
-    for name, fn in (("prefill", lambda: pre_c(params, obs)),
-                     ("loop", lambda: samp_c(params, cache, jax.random.key(1)))):
+    for name, fn, compiled in (("prefill", lambda: pre_c(params, obs, ins), pre_c),
+                               ("loop", lambda: samp_c(params, cache, jax.random.key(1)), samp_c)):
       d = tempfile.mkdtemp(dir=trace_dir, prefix=name + "-")
       with jax.profiler.trace(d, create_perfetto_trace=True):
         for _ in range(3):
           jax.block_until_ready(fn())
-      res[f"trace_{name}"] = trace_summary.summarize(trace_summary.find_trace(d), calls=3)
+      res[f"trace_{name}"] = trace_summary.summarize(trace_summary.find_trace(d), calls=3, top=14,
+                                                     hlo_text=compiled.as_text())
   return res
+
+
+def random_heads(model: WorldActionModel) -> WorldActionModel:
+  """Wan zero-initialises its output heads; timing and agreement checks want real outputs."""
+  for i, head in enumerate((model.head, model.delta_head, model.action_head)):
+    kernel = head.head.kernel
+    kernel[...] = 0.3 * jax.random.normal(jax.random.key(100 + i), kernel.shape) / kernel.shape[0] ** 0.5
+  return model
 
 
 def main(a: Args) -> list[dict]:
   cfg = configs.get(a.preset, attention_kernel=a.kernel, attention_impl=a.impl, remat="none")
-  params = nnx.split(nnx.jit(lambda: WorldActionModel(cfg, rngs=nnx.Rngs(0)))())[1]
+  params = nnx.split(nnx.jit(lambda: random_heads(WorldActionModel(cfg, rngs=nnx.Rngs(0))))())[1]
   params = jax.tree.map(lambda p: p.astype(jnp.bfloat16), params)
   obs_pair = tuple(jax.tree.map(jnp.asarray, observation(example_batch(cfg, 1, seed=s)))
                    for s in (0, 1))
-  rows = []
+  rows, reference = [], None
   for variant in a.variants:
     try:
       row = time_variant(a, cfg, params, obs_pair, variant, a.trace)
+      actions = row.pop("actions")  # same weights, observation and noise key in every variant
+      if reference is None:
+        reference = actions
+      row["actions_rel_err_vs_first"] = float(
+          np.linalg.norm(actions - reference) / max(np.linalg.norm(reference), 1e-12))
     except Exception as err:  # one bad flag must not lose the other variants' numbers
       if len(a.variants) == 1:
         raise

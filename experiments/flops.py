@@ -41,10 +41,14 @@ def train_step_flops(cfg: ModelConfig, batch_size: int) -> dict[str, float]:
   return {k: 3 * batch_size * cfg.num_layers * v for k, v in per_block.items()}
 
 
-def prefill_flops(cfg: ModelConfig, batch_size: int = 1) -> float:
+def prefill_flops(cfg: ModelConfig, batch_size: int = 1, instruction_cached: bool = False) -> float:
+  """With `instruction_cached`, the T5 tokens' cross K/V come from `model.instruction`; only
+  the proprio token's are computed (padding keys are zeros)."""
   layout = attention.prefill_layout(cfg.tokens_per_frame)
   f = block_forward_flops(cfg, 4 * cfg.tokens_per_frame, 0, layout)
   f["action_ctx_kv"] = 2 * cfg.action_ctx_len * 2 * cfg.action_dim ** 2
+  if instruction_cached:
+    f["video_matmul"] -= 2 * (cfg.video_ctx_len - 1) * 2 * cfg.video_dim ** 2
   return batch_size * cfg.num_layers * sum(f.values())
 
 

@@ -13,8 +13,9 @@ step() {  # step SECONDS command...
   echo "=== $*"; timeout "$need" "$@" 2>&1 | grep -v "^WARNING: All log messages" | tail -n 20
 }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
-# Inference with every command-buffer type XLA has (CUDA graphs, loops as conditional nodes)
-# against the defaults, rolled (fast compile) then with unrolled layer scans.
-CB=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL
-step 300 python -m experiments.bench_infer --calls 30 --trace /tmp/trace --out "$OUT/infer.jsonl" \
-  --variants "" "xla_gpu_enable_command_buffer=$CB" "unroll=30" "unroll=30 xla_gpu_enable_command_buffer=$CB"
+# The serving layout (per-layer weights, fused projections) against the rolled baseline:
+# rolled Euler loop first (fast compile), then the cached instruction, XLA attention in the
+# action loop, the layout without fusion, and the straight-line loop (slow compile) last.
+step 560 python -m experiments.bench_infer --calls 50 --trace /tmp/trace --out "$OUT/infer.jsonl" \
+  --variants "" "serve=1" "serve=1 instruction=1" "serve=1 loop_impl=xla" "serve=1 fuse=0" \
+  "serve=1 flow_unroll=1"

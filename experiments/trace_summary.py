@@ -15,6 +15,7 @@ import glob
 import gzip
 import json
 import os
+import re
 
 
 def find_trace(log_dir: str) -> str:
@@ -33,8 +34,30 @@ def _union_us(intervals: list[tuple[float, float]]) -> float:
   return total
 
 
-def summarize(path: str, calls: int = 1, top: int = 10) -> dict:
-  """Per-call kernel count, busy and span time (ms), and the top kernels by total time."""
+def kernel_family(name: str, shapes: dict[str, str] | None = None) -> str:
+  """`gemm_fusion_dot_2453` -> `gemm_fusion_dot bf16[32,9216]`: unrolled programs give every
+  layer's fusion its own number, so per-name totals hide where the time goes; the result
+  shape (from the HLO instruction of that name, when given) tells the GEMMs apart."""
+  family = re.sub(r"([._]\d+)+$", "", name)
+  shape = (shapes or {}).get(name)
+  return f"{family} {shape}" if shape else family
+
+
+def hlo_shapes(hlo_text: str) -> dict[str, str]:
+  """Kernel name -> result shape of the optimized-HLO instruction it runs (`a.12` -> `a_12`)."""
+  found = re.findall(r"^\s*(?:ROOT )?%?([\w.\-]+) = (\w+\[[\d,]*\])", hlo_text, re.M)
+  return {name.replace(".", "_").replace("-", "_"): shape for name, shape in found}
+
+
+def _ranked(durations: dict[str, list[float]], calls: int, top: int) -> list[dict]:
+  ranked = sorted(durations.items(), key=lambda kv: -sum(kv[1]))[:top]
+  return [{"name": n[:80], "count": len(d) // calls, "ms": round(sum(d) / calls / 1e3, 3)}
+          for n, d in ranked]
+
+
+def summarize(path: str, calls: int = 1, top: int = 10, hlo_text: str | None = None) -> dict:
+  """Per-call kernel count, busy and span time (ms), and the top kernels by total time, by
+  name and by family (numeric suffix dropped)."""
   with gzip.open(path, "rt") as fh:
     data = json.load(fh)
   events = data["traceEvents"] if isinstance(data, dict) else data
@@ -45,16 +68,18 @@ def summarize(path: str, calls: int = 1, top: int = 10) -> dict:
     return {"device_events": 0}
   spans = [(e["ts"], e["ts"] + e.get("dur", 0.0)) for e in kernels]
   by_name: dict[str, list[float]] = collections.defaultdict(list)
+  by_family: dict[str, list[float]] = collections.defaultdict(list)
+  shapes = hlo_shapes(hlo_text) if hlo_text else None
   for e in kernels:
     by_name[e["name"]].append(e.get("dur", 0.0))
-  ranked = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))[:top]
+    by_family[kernel_family(e["name"], shapes)].append(e.get("dur", 0.0))
   span = max(b for _, b in spans) - min(a for a, _ in spans)
   return {
       "device_events": len(kernels) // calls,
       "busy_ms": round(_union_us(spans) / calls / 1e3, 3),
       "span_ms": round(span / calls / 1e3, 3),
-      "top": [{"name": n[:80], "count": len(d) // calls, "ms": round(sum(d) / calls / 1e3, 3)}
-              for n, d in ranked],
+      "top": _ranked(by_name, calls, top),
+      "top_families": _ranked(by_family, calls, top),
   }
 
 

@@ -18,6 +18,10 @@ def test_flop_counts_match_hand_arithmetic():
   # Self-attention pairs of the groups plan: 288^2 + 96*384 + 768*1152 + 32*416.
   pairs = 288 ** 2 + 96 * 384 + 768 * 1152 + 32 * 416
   assert math.isclose(f["self_attention"], 3 * 30 * 4 * pairs * 3072, rel_tol=1e-9)
+  # A cached instruction leaves one of the 576 C^v tokens' K/V to compute: 15% of the prefill.
+  full, cached = flops.prefill_flops(cfg), flops.prefill_flops(cfg, instruction_cached=True)
+  assert math.isclose(full - cached, 30 * 2 * 575 * 2 * 3072 ** 2, rel_tol=1e-9)
+  assert 0.14 < 1 - cached / full < 0.17
 
 
 @pytest.mark.slow
@@ -25,7 +29,8 @@ def test_bench_scripts_run_on_tiny(tmp_path):
   r = bench_train.main(bench_train.Args(preset="tiny", layers=2, batch=2, impl="xla", steps=2))
   assert r["step_ms"] > 0 and math.isfinite(r["loss"]) and r["layers"] == 2
   rows = bench_infer.main(bench_infer.Args(preset="tiny", impl="xla", calls=3, steps=4,
-                                          variants=("", "unroll=4 flow_unroll=1"),
+                                          variants=("", "unroll=4 flow_unroll=1",
+                                                    "serve=1 instruction=1"),
                                           trace=str(tmp_path)))
   for r in rows:
     assert 0 < r["prefill_ms_p50"] and r["loop_ms_p50"] > r["one_step_call_ms_p50"] * 0.5
@@ -33,11 +38,17 @@ def test_bench_scripts_run_on_tiny(tmp_path):
   assert rows[0]["hlo_loop"]["whiles"] == 3 and rows[1]["hlo_loop"]["whiles"] == 1
   assert rows[0]["hlo_prefill"]["whiles"] == 1 and rows[1]["hlo_prefill"]["whiles"] == 0
   assert rows[1]["trace_loop"] == {"device_events": 0}  # CPU: no device process in the trace
+  # Serving layout: no layer loops left either; every variant computes the same actions.
+  assert rows[2]["hlo_prefill"]["whiles"] == 0 and rows[2]["hlo_loop"]["whiles"] == 2
+  assert all(r["actions_rel_err_vs_first"] < 1e-5 for r in rows)
 
 
 def test_variant_parsing():
   assert bench_infer.parse_variant("unroll=30 flow_unroll=1 xla_gpu_graph_min_graph_size=1") == (
-      {"inference_unroll": 30, "flow_unroll": True}, {"xla_gpu_graph_min_graph_size": "1"})
+      {"inference_unroll": 30, "flow_unroll": True},
+      {"serve": False, "fuse": True, "instruction": False}, {"xla_gpu_graph_min_graph_size": "1"})
+  assert bench_infer.parse_variant("serve=1 fuse=0 instruction=1 loop_impl=xla")[1] == {
+      "serve": True, "fuse": False, "instruction": True, "loop_impl": "xla"}
   with pytest.raises(ValueError, match="unknown variant key"):
     bench_infer.parse_variant("unrol=3")
 

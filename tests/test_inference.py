@@ -61,8 +61,7 @@ def test_cache_layout(tiny_cfg, tiny_model, tiny_batch):
   assert cache["k"].shape == (L, 4, 4 * p, tiny_cfg.num_heads, tiny_cfg.head_dim)
   assert cache["ctx_k"].shape == (L, 4, tiny_cfg.action_ctx_len, tiny_cfg.action_cross_heads,
                                   tiny_cfg.head_dim)
-  assert cache["video_ctx_v"].shape == (L, 4, tiny_cfg.video_ctx_len, tiny_cfg.video_cross_heads,
-                                        tiny_cfg.head_dim)
+  assert set(cache) == {"k", "v", "ctx_k", "ctx_v", "ctx_len", "action_mask", "state"}
 
 
 def test_unrolled_inference_passes_match_the_scan(tiny_cfg, tiny_model, tiny_batch):

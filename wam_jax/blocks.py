@@ -26,7 +26,11 @@ HEADS = (axes.BATCH, axes.SEQ, axes.HEADS, axes.HEAD_DIM)
 
 
 class Attention(nnx.Module):
-  """q/k/v/o projections with full-width qk RMSNorm (Wan's `self_attn` / `cross_attn`)."""
+  """q/k/v/o projections with full-width qk RMSNorm (Wan's `self_attn` / `cross_attn`).
+
+  `fuse_qkv` / `fuse_kv` switch to the serving layout (one GEMM for projections that share
+  their input); the math is unchanged.
+  """
 
   def __init__(self, dim: int, inner: int, head_dim: int, eps: float, *, rngs: nnx.Rngs,
                dtype: str):
@@ -37,7 +41,17 @@ class Attention(nnx.Module):
     self.o = layers.Linear(inner, dim, (axes.HEADS, axes.EMBED), rngs=rngs, dtype=dtype)
     self.norm_q = layers.RMSNorm(inner, eps, rngs=rngs, name=axes.HEADS)
     self.norm_k = layers.RMSNorm(inner, eps, rngs=rngs, name=axes.HEADS)
+    self.qkv: layers.FusedLinear | None = nnx.data(None)  # set by fuse_qkv
+    self.kv: layers.FusedLinear | None = nnx.data(None)  # set by fuse_kv
     self.head_dim = head_dim
+
+  def fuse_qkv(self):
+    """Self-attention: q, k and v of the same tokens as one GEMM."""
+    self.qkv, self.q, self.k, self.v = layers.FusedLinear([self.q, self.k, self.v]), None, None, None
+
+  def fuse_kv(self):
+    """Cross-attention: k and v of the context as one GEMM (q reads other tokens)."""
+    self.kv, self.k, self.v = layers.FusedLinear([self.k, self.v]), None, None
 
   def _heads(self, x_BLI: jax.Array) -> jax.Array:
     b, l, _ = x_BLI.shape
@@ -47,7 +61,15 @@ class Attention(nnx.Module):
     return self._heads(self.norm_q(self.q(x_BLD)))
 
   def key_value(self, x_BLD: jax.Array) -> tuple[jax.Array, jax.Array]:
-    return self._heads(self.norm_k(self.k(x_BLD))), self._heads(self.v(x_BLD))
+    k, v = self.kv(x_BLD) if self.kv is not None else (self.k(x_BLD), self.v(x_BLD))
+    return self._heads(self.norm_k(k)), self._heads(v)
+
+  def query_key_value(self, x_BLD: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Self-attention q, k, v [B, L, H, K], q and k normed."""
+    if self.qkv is None:
+      return (self.query(x_BLD),) + self.key_value(x_BLD)
+    q, k, v = self.qkv(x_BLD)
+    return self._heads(self.norm_q(q)), self._heads(self.norm_k(k)), self._heads(v)
 
   def out(self, o_BLHK: jax.Array) -> jax.Array:
     b, l = o_BLHK.shape[:2]
@@ -68,6 +90,11 @@ class DiTBlock(nnx.Module):
                           dtype=dtype)
     self.eps = eps
 
+  def fuse(self):
+    """Serving layout (`wam_jax.serving`): fused self-attention q|k|v, cross-attention k|v."""
+    self.self_attn.fuse_qkv()
+    self.cross_attn.fuse_kv()
+
   def mod(self, e0_BS6D: jax.Array) -> tuple[jax.Array, ...]:
     """shift1, scale1, gate1, shift2, scale2, gate2, each [B, S, D], fp32."""
     table = self.modulation[...][None, None] + e0_BS6D.astype(jnp.float32)
@@ -75,10 +102,8 @@ class DiTBlock(nnx.Module):
 
   def qkv(self, x_BLD, mod, cos, sin):
     """Self-attention q, k, v [B, L, H, K]; q and k normed then rotated."""
-    h = layers.adaln(x_BLD, mod[0], mod[1], self.eps)
-    q = rope.apply(self.self_attn.query(h), cos, sin)
-    k, v = self.self_attn.key_value(h)
-    return q, rope.apply(k, cos, sin), v
+    q, k, v = self.self_attn.query_key_value(layers.adaln(x_BLD, mod[0], mod[1], self.eps))
+    return rope.apply(q, cos, sin), rope.apply(k, cos, sin), v
 
   def context_kv(self, ctx_BCD: jax.Array) -> tuple[jax.Array, jax.Array]:
     return self.cross_attn.key_value(ctx_BCD)
@@ -133,14 +158,15 @@ def mot_block(block: MoTBlock, x_v, x_a, video: Stream, action: Stream, layout: 
   return x_v, x_a
 
 
-def video_block(block: DiTBlock, x_v, video: Stream, layout: attention.Layout, cfg: ModelConfig):
-  """The video expert alone (prefill over A/R/C/Delta); also returns the rotated K/V to cache."""
+def video_block(block: DiTBlock, x_v, video: Stream, ctx_kv, layout: attention.Layout,
+                cfg: ModelConfig):
+  """The video expert alone (prefill over A/R/C/Delta, or plain Wan) against given context
+  K/V; also returns the rotated self-attention K/V to cache."""
   mod = block.mod(video.e0)
   q, k, v = block.qkv(x_v, mod, video.cos, video.sin)
   o = attention.directed_attention(q, k, v, layout, layout, cfg.attention_kernel,
                                    cfg.attention_impl)
-  ck, cv = block.context_kv(video.ctx)
-  return block.finish(x_v, o, mod, ck, cv, video.ctx_len, cfg.attention_impl), (k, v), (ck, cv)
+  return block.finish(x_v, o, mod, ctx_kv[0], ctx_kv[1], video.ctx_len, cfg.attention_impl), (k, v)
 
 
 def action_block(block: DiTBlock, x_a, action: Stream, cache_kv, ctx_kv, cfg: ModelConfig):

@@ -1,9 +1,11 @@
 """Cached inference: one video prefill, then an action-only Euler loop in one jitted call.
 
-`prefill(model, observation) -> cache` and `sample_actions(model, cache, rng, num_steps,
-prefix=None, prefix_len=0)`. Both are thin wrappers over pure functions of
-(graphdef, params, ...) jitted once per graph definition: shapes are fixed, `prefix_len` is
-traced, so replanning with a different prefix never recompiles.
+`prefill(model, observation, instruction=None) -> cache` and `sample_actions(model, cache,
+rng, num_steps, prefix=None, prefix_len=0)`; `instruction(model, t5)` once per episode
+caches the instruction's cross-attention K/V for every later prefill. All are thin wrappers
+over pure functions of (graphdef, params, ...) jitted once per graph definition: shapes are
+fixed, `prefix_len` is traced, so replanning with a different prefix never recompiles. For
+latency, pass a `serving.prepare`d model (per-layer, fused, compute-dtype weights).
 """
 
 from __future__ import annotations
@@ -17,8 +19,13 @@ from flax import nnx
 from wam_jax.model import WorldActionModel
 
 
-def prefill_fn(graphdef, params, observation: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
-  return nnx.merge(graphdef, params).prefill(observation)
+def prefill_fn(graphdef, params, observation: Mapping[str, jax.Array],
+               instruction: Mapping[str, jax.Array] | None = None) -> dict[str, jax.Array]:
+  return nnx.merge(graphdef, params).prefill(observation, instruction)
+
+
+def instruction_fn(graphdef, params, t5_BSD: jax.Array) -> dict[str, jax.Array]:
+  return nnx.merge(graphdef, params).instruction(t5_BSD)
 
 
 def sample_fn(graphdef, params, cache: Mapping[str, jax.Array], rng: jax.Array, prefix, prefix_len,
@@ -54,12 +61,21 @@ def _noise(rng: jax.Array, shape) -> jax.Array:
 
 
 _prefill_jit = jax.jit(prefill_fn, static_argnums=0)
+_instruction_jit = jax.jit(instruction_fn, static_argnums=0)
 _sample_jit = jax.jit(sample_fn, static_argnums=0, static_argnames=("num_steps",))
 
 
-def prefill(model: WorldActionModel, observation: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+def prefill(model: WorldActionModel, observation: Mapping[str, jax.Array],
+            instruction: Mapping[str, jax.Array] | None = None) -> dict[str, jax.Array]:
   graphdef, params = nnx.split(model)
-  return _prefill_jit(graphdef, params, dict(observation))
+  return _prefill_jit(graphdef, params, dict(observation),
+                      None if instruction is None else dict(instruction))
+
+
+def instruction(model: WorldActionModel, t5_BSD: jax.Array) -> dict[str, jax.Array]:
+  """Per-layer K/V of the instruction's T5 tokens: compute once per episode, pass to `prefill`."""
+  graphdef, params = nnx.split(model)
+  return _instruction_jit(graphdef, params, t5_BSD)
 
 
 def sample_actions(model: WorldActionModel, cache: Mapping[str, jax.Array], rng: jax.Array,

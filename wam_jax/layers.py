@@ -50,6 +50,32 @@ class Linear(nnx.Module):
     return y
 
 
+class FusedLinear(nnx.Module):
+  """Several `Linear`s of one input as one GEMM: x @ [W_1 | W_2 | ...], split after.
+
+  A serving layout (`wam_jax.serving`): one wider GEMM instead of several narrow ones of the
+  same activations — fewer launches and more output tiles for small token counts.
+  """
+
+  def __init__(self, parts: Sequence[Linear]):
+    if len({p.dtype for p in parts}) != 1 or len({p.bias is None for p in parts}) != 1:
+      raise ValueError("fused linears must share compute dtype and bias presence")
+    cat = lambda vs: jnp.concatenate([v[...] for v in vs], axis=-1)
+    meta = lambda v: {"logical": v.get_metadata()["logical"]} if "logical" in v.get_metadata() else {}
+    self.kernel = nnx.Param(cat([p.kernel for p in parts]), **meta(parts[0].kernel))
+    self.bias = (None if parts[0].bias is None else
+                 nnx.Param(cat([p.bias for p in parts]), **meta(parts[0].bias)))
+    self.sizes = tuple(p.kernel.shape[-1] for p in parts)
+    self.dtype = parts[0].dtype
+
+  def __call__(self, x: jax.Array) -> tuple[jax.Array, ...]:
+    y = jnp.dot(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
+    if self.bias is not None:
+      y = y + self.bias[...].astype(self.dtype)
+    edges = [sum(self.sizes[:i]) for i in range(len(self.sizes) + 1)]
+    return tuple(y[..., a:b] for a, b in zip(edges[:-1], edges[1:]))
+
+
 def layer_norm(x: jax.Array, eps: float) -> jax.Array:
   """LayerNorm without affine, in fp32."""
   x = x.astype(jnp.float32)

@@ -147,11 +147,17 @@ class WorldActionModel(nnx.Module):
     m = mask_BTA.astype(jnp.float32)
     return self.action_in(jnp.concatenate([actions_BTA * m, m], -1)).astype(jnp.float32)
 
-  def video_stream(self, obs, sigma_BT: jax.Array, frames) -> tuple[blocks.Stream, jax.Array]:
+  def video_stream(self, obs, sigma_BT: jax.Array, frames, context: bool = True
+                   ) -> tuple[blocks.Stream, jax.Array]:
+    """Time modulation, RoPE and (unless `context` is False) the embedded C^v."""
     e, e0 = self.time_embedding(sigma_BT)
     cos, sin = rope.tables(rope.frame_positions(self.config, frames), self.config.head_dim,
                            self.config.rope_theta)
-    ctx, length = self.video_context(obs)
+    if context:
+      ctx, length = self.video_context(obs)
+    else:
+      b = sigma_BT.shape[0]
+      ctx, length = None, jnp.full((b,), self.config.t5_len + 1, jnp.int32)
     return blocks.Stream(e0, cos, sin, ctx, length), e
 
   def action_stream(self, obs, sigma_BT: jax.Array) -> tuple[blocks.Stream, jax.Array]:
@@ -224,30 +230,70 @@ class WorldActionModel(nnx.Module):
     return x_v, x_a, tapped
 
   # ---- inference passes ----------------------------------------------------------------
-  def prefill(self, obs: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+  def _layer_loop(self, fn, carry, xs=None):
+    """`fn(block, carry, x) -> (carry, y)` over the blocks.
+
+    Stacked blocks (the training layout): a scan, `xs`/`ys` stacked on a leading layer axis.
+    Per-layer blocks (`serving.prepare`): a Python loop, `xs`/`ys` lists of per-layer arrays,
+    so every layer's weights and cache are separate buffers read in place.
+    """
+    if isinstance(self.blocks, nnx.List):
+      ys = []
+      for i, blk in enumerate(self.blocks):
+        carry, y = fn(blk, carry, jax.tree.map(lambda s: s[i], xs, is_leaf=_is_layer_list))
+        ys.append(y)
+      return carry, jax.tree.map(lambda *leaves: list(leaves), *ys)
+    graphdef, params = nnx.split(self.blocks)
+    body = lambda c, px: fn(nnx.merge(graphdef, px[0]), c, px[1])
+    return jax.lax.scan(body, carry, (params, xs), unroll=self.config.inference_unroll)
+
+  def instruction(self, t5_BSD: jax.Array) -> dict[str, jax.Array]:
+    """The instruction's share of a prefill: per-layer video cross-attention K/V of the T5
+    tokens. Constant over an episode, so a controller computes it once and hands it to every
+    `prefill` (15% of the prefill's FLOPs at full size)."""
+    cfg = self.config
+    if t5_BSD.shape[1:] != (cfg.t5_len, cfg.text_dim):
+      raise ValueError(f"t5_embedding of shape {t5_BSD.shape} must be [B, {cfg.t5_len}, "
+                       f"{cfg.text_dim}] (zero-padded to t5_len, as Wan does)")
+    text = self.text_embedding(t5_BSD).astype(jnp.float32)
+    _, (k, v) = self._layer_loop(lambda blk, c, _: (c, blk.video.context_kv(text)), None)
+    return {"text_k": k, "text_v": v}
+
+  def prefill(self, obs: Mapping[str, jax.Array],
+              instruction: Mapping[str, jax.Array] | None = None) -> dict[str, jax.Array]:
     """One video-expert pass over A/R/C/Delta; the per-layer K/V the action loop needs.
 
     The cache holds, per layer, the self-attention K/V of the 4P prefix tokens (after
-    qk-norm and RoPE) and the cross-attention K/V of both contexts: C^a's feed every action
-    step; C^v's are kept for callers that re-prefill under the same instruction.
+    qk-norm and RoPE) and the action expert's cross-attention K/V of C^a. With `instruction`
+    (from `self.instruction`), the T5 part of C^v is not recomputed: only the proprio token's
+    K/V are, and padding keys (masked by length) are zeros.
     """
     cfg = self.config
     b, p = obs["observed_latents"].shape[0], cfg.tokens_per_frame
     x_v = jnp.concatenate([self.embed_frames(obs["observed_latents"]),
                            jnp.broadcast_to(self.imprint_tokens[...], (b, p, cfg.video_dim))], 1)
-    video, _ = self.video_stream(obs, jnp.zeros((b, 4)), [0, 1, 2, 2])
+    if instruction is None:
+      video, _ = self.video_stream(obs, jnp.zeros((b, 4)), [0, 1, 2, 2])
+      text = None
+    else:
+      video, _ = self.video_stream(obs, jnp.zeros((b, 4)), [0, 1, 2, 2], context=False)
+      proprio = self.video_state(obs["state"])[:, None].astype(jnp.float32)
+      text = (instruction["text_k"], instruction["text_v"])
     ctx_a, ctx_len_a = self.action_context(obs)
     layout = attention.prefill_layout(p)
-    graphdef, params = nnx.split(self.blocks)
 
-    def body(xv, p_layer):
-      blk = nnx.merge(graphdef, p_layer)
-      xv, kv, video_ctx_kv = blocks.video_block(blk.video, xv, video, layout, cfg)
-      return xv, (kv, blk.action.context_kv(ctx_a), video_ctx_kv)
+    def layer(blk, xv, text_kv):
+      if text_kv is None:
+        ctx_kv = blk.video.context_kv(video.ctx)
+      else:
+        pk, pv = blk.video.context_kv(proprio)
+        pad = lambda t5, x: _pad_context(jnp.concatenate([t5, x.astype(t5.dtype)], 1), cfg.video_ctx_len)
+        ctx_kv = (pad(text_kv[0], pk), pad(text_kv[1], pv))
+      xv, kv = blocks.video_block(blk.video, xv, video, ctx_kv, layout, cfg)
+      return xv, (kv, blk.action.context_kv(ctx_a))
 
-    _, (kv, ctx_kv, video_ctx_kv) = jax.lax.scan(body, x_v, params, unroll=cfg.inference_unroll)
+    _, (kv, ctx_kv) = self._layer_loop(layer, x_v, text)
     return {"k": kv[0], "v": kv[1], "ctx_k": ctx_kv[0], "ctx_v": ctx_kv[1],
-            "video_ctx_k": video_ctx_kv[0], "video_ctx_v": video_ctx_kv[1],
             "ctx_len": ctx_len_a, "action_mask": obs["action_mask"].astype(bool),
             "state": obs["state"]}
 
@@ -259,14 +305,12 @@ class WorldActionModel(nnx.Module):
     cos, sin = rope.tables(rope.action_positions(cfg), cfg.head_dim, cfg.rope_theta)
     stream = blocks.Stream(e0, cos, sin, None, cache["ctx_len"])
     x_a = self.action_tokens(actions_BTA, cache["action_mask"])
-    graphdef, params = nnx.split(self.blocks.action)
 
-    def body(xa, xs):
-      p_layer, k, v, ck, cv = xs
-      return blocks.action_block(nnx.merge(graphdef, p_layer), xa, stream, (k, v), (ck, cv), cfg), None
+    def layer(blk, xa, kv):
+      k, v, ck, cv = kv
+      return blocks.action_block(blk.action, xa, stream, (k, v), (ck, cv), cfg), None
 
-    x_a, _ = jax.lax.scan(body, x_a, (params, cache["k"], cache["v"], cache["ctx_k"], cache["ctx_v"]),
-                          unroll=cfg.inference_unroll)
+    x_a, _ = self._layer_loop(layer, x_a, (cache["k"], cache["v"], cache["ctx_k"], cache["ctx_v"]))
     return self.action_head(x_a, e)
 
 
@@ -285,21 +329,25 @@ def wan_forward(model: WorldActionModel, latents_BThwC: jax.Array, sigma_BT: jax
   ctx = model.text_embedding(t5_BSD).astype(jnp.float32)
   stream = blocks.Stream(e0, cos, sin, ctx, jnp.full((b,), ctx.shape[1], jnp.int32))
   layout = ((attention.FUTURE, x.shape[1]),)  # F attends F: unmasked
-  graphdef, params = nnx.split(model.blocks.video)
 
-  def body(x, p):
-    return blocks.video_block(nnx.merge(graphdef, p), x, stream, layout, cfg)[0], None
+  def layer(blk, x, _):
+    return blocks.video_block(blk.video, x, stream, blk.video.context_kv(ctx), layout, cfg)[0], None
 
-  x, _ = jax.lax.scan(body, x, params)
+  x, _ = model._layer_loop(layer, x)
   out = model.head(x, e)
   return unpatchify(out, t, cfg.latent_height, cfg.latent_width, cfg.patch)
 
 
-def _pad_context(ctx_BCD: jax.Array, n: int) -> jax.Array:
-  pad = n - ctx_BCD.shape[1]
+def _is_layer_list(x) -> bool:
+  return isinstance(x, list)
+
+
+def _pad_context(ctx_BC_: jax.Array, n: int) -> jax.Array:
+  """Zero-pad the context axis (1) of [B, C, ...] to n tokens."""
+  pad = n - ctx_BC_.shape[1]
   if pad < 0:
-    raise ValueError(f"context of {ctx_BCD.shape[1]} tokens exceeds its padded length {n}")
-  return jnp.pad(ctx_BCD, ((0, 0), (0, pad), (0, 0)))
+    raise ValueError(f"context of {ctx_BC_.shape[1]} tokens exceeds its padded length {n}")
+  return jnp.pad(ctx_BC_, ((0, 0), (0, pad)) + ((0, 0),) * (ctx_BC_.ndim - 2))
 
 
 def init(cfg: ModelConfig, seed: int = 0) -> WorldActionModel:

@@ -1,0 +1,121 @@
+"""The serving layout computes what the training layout computes, without slicing weights."""
+
+import dataclasses
+import re
+
+import chex
+import numpy as np
+import jax
+import jax.numpy as jnp
+import pytest
+from flax import nnx
+
+from checkpoints import export, params_io
+from conftest import randomize_heads, rel_err
+from wam_jax import inference, serving
+from wam_jax.batch import observation
+from wam_jax.model import WorldActionModel
+
+
+@pytest.fixture(scope="module")
+def served(tiny_model):
+  return serving.prepare(tiny_model)
+
+
+def _stack(cache):
+  return {k: jnp.stack(v) if isinstance(v, list) else v for k, v in cache.items()}
+
+
+def test_prepared_layout_is_per_layer_fused_and_leaves_the_original(tiny_cfg, tiny_model, served):
+  assert serving.is_prepared(served) and not serving.is_prepared(tiny_model)
+  assert len(served.blocks) == tiny_cfg.num_layers
+  attn = served.blocks[2].video.self_attn
+  assert attn.q is None and attn.qkv.kernel.shape == (tiny_cfg.video_dim, 3 * tiny_cfg.attn_dim)
+  np.testing.assert_array_equal(attn.qkv.kernel[...][:, tiny_cfg.attn_dim:2 * tiny_cfg.attn_dim],
+                                tiny_model.blocks.video.self_attn.k.kernel[...][2])
+  cross = served.blocks[0].action.cross_attn
+  assert cross.q is not None and cross.kv.kernel.shape == (tiny_cfg.action_dim, 2 * tiny_cfg.action_dim)
+  # The original keeps the stacked, unfused training layout.
+  assert tiny_model.blocks.video.self_attn.q.kernel.shape[0] == tiny_cfg.num_layers
+  assert tiny_model.blocks.video.self_attn.qkv is None
+
+
+def test_serving_layout_matches_the_training_layout(tiny_model, served, tiny_batch):
+  obs = observation(tiny_batch)
+  ref, out = inference.prefill(tiny_model, obs), inference.prefill(served, obs)
+  assert isinstance(out["k"], list) and len(out["k"]) == len(served.blocks)
+  for key in ("k", "v", "ctx_k", "ctx_v"):
+    np.testing.assert_allclose(_stack(out)[key], ref[key], rtol=1e-5, atol=1e-5)
+  prefix = jnp.where(tiny_batch["action_mask"], tiny_batch["actions"], 0.0)
+  a = inference.sample_actions(tiny_model, ref, jax.random.key(3), 10, prefix, 4)
+  b = inference.sample_actions(served, out, jax.random.key(3), 10, prefix, 4)
+  assert float(jnp.abs(a).max()) > 0.5  # heads randomised: a real function of the inputs
+  np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
+
+
+def test_bf16_serving_layout_stays_within_bf16_tolerance(tiny_cfg, tiny_batch):
+  cfg = dataclasses.replace(tiny_cfg, dtype="bfloat16")
+  model = randomize_heads(WorldActionModel(cfg, rngs=nnx.Rngs(0)))
+  served = serving.prepare(model)
+  linear = served.blocks[0].video.self_attn.qkv
+  assert linear.kernel[...].dtype == jnp.bfloat16  # matmul weights in the compute dtype
+  assert served.blocks[0].video.self_attn.norm_q.scale[...].dtype == jnp.float32  # norms fp32
+  assert served.blocks[0].video.modulation[...].dtype == jnp.float32
+  obs = observation(tiny_batch)
+  fp32 = WorldActionModel(tiny_cfg, rngs=nnx.Rngs(0))
+  nnx.update(fp32, nnx.state(model))
+  run = lambda m: inference.sample_actions(m, inference.prefill(m, obs), jax.random.key(1), 10)
+  ref, a, b = run(fp32), run(model), run(served)
+  assert rel_err(a, ref) < 3e-2 and rel_err(b, ref) < 3e-2
+  assert rel_err(b, a) < 3e-2
+
+
+def test_rolled_action_loop_reads_per_layer_weights_in_place(tiny_model, served, tiny_batch):
+  """A rolled loop over stacked weights dynamic-slices every layer's weights and cache each
+  step (on a GPU: copies); over the serving layout only the scalar sigma is sliced."""
+  obs = observation(jax.tree.map(lambda x: x[:1], tiny_batch))
+
+  def sliced_shapes(model):
+    graphdef, params = nnx.split(model)
+    cache = inference.prefill(model, obs)
+    loop = jax.jit(lambda p, c, r: inference.sample_fn(graphdef, p, c, r, None, 0, num_steps=4))
+    text = loop.lower(params, cache, jax.random.key(0)).compile().as_text()
+    return re.findall(r"= \w+\[([\d,]*)\][^=\n]*? dynamic-slice\(", text)
+
+  stacked = sliced_shapes(tiny_model)
+  assert any(s.count(",") >= 1 for s in stacked)  # weight / cache slices in the loop
+  assert all(s.count(",") == 0 for s in sliced_shapes(served))  # scalars only
+
+
+def test_instruction_cache_equals_a_full_prefill(tiny_model, served, tiny_batch):
+  obs = observation(tiny_batch)
+  for model in (tiny_model, served):
+    instruction = inference.instruction(model, obs["t5_embedding"])
+    for state_shift in (0.0, 1.0):  # the proprio token of C^v changes; the instruction does not
+      o = dict(obs, state=obs["state"] + state_shift)
+      full, cached = _stack(inference.prefill(model, o)), _stack(inference.prefill(model, o, instruction))
+      for key in ("k", "v"):
+        np.testing.assert_allclose(cached[key], full[key], rtol=1e-5, atol=1e-5)
+    far = dict(obs, state=obs["state"] + 1.0)
+    assert float(jnp.abs(_stack(inference.prefill(model, far, instruction))["k"]
+                         - _stack(inference.prefill(model, obs, instruction))["k"]).max()) > 1e-3
+  with pytest.raises(ValueError, match="t5_embedding of shape"):
+    served.instruction(obs["t5_embedding"][:, :3])
+
+
+def test_served_replanning_never_retraces(served, tiny_batch):
+  graphdef, params = nnx.split(served)
+  sample = jax.jit(chex.assert_max_traces(
+      lambda p, c, r, x, n: inference.sample_fn(graphdef, p, c, r, x, n, num_steps=4), n=1))
+  cache = inference.prefill(served, observation(tiny_batch))
+  prefix = jnp.where(tiny_batch["action_mask"], tiny_batch["actions"], 0.0)
+  for i, d in enumerate((0, 3, 8)):
+    out = sample(params, cache, jax.random.key(i), prefix, jnp.int32(d))
+    np.testing.assert_array_equal(out[:, :d], prefix[:, :d])
+
+
+def test_serving_copy_is_neither_checkpointed_nor_exported(served, tmp_path):
+  with pytest.raises(ValueError, match="cannot be checkpointed"):
+    params_io.save_params(served, str(tmp_path / "p"))
+  with pytest.raises(ValueError, match="cannot be exported"):
+    export.torch_state_dict(served)

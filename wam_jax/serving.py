@@ -1,0 +1,62 @@
+"""The serving layout: the same model with its weights arranged for latency.
+
+Training keeps the 30 blocks stacked (one compiled scan body, one sharding rule per weight)
+and q, k, v as Wan's separate projections (conversion and export stay one-to-one). A serving
+call reads every weight once, and on a GPU both choices cost it time (H100, wam-5b, batch 1):
+
+* a scan over stacked weights copies each layer's slice out of the stack every iteration —
+  inside the rolled Euler loop 30 copies per step, 14.7 of 49 ms;
+* projections of the same input as separate GEMMs: at 32 action tokens each is a short
+  kernel whose launch and ramp cost about what its weight read does, and at 384 prefill
+  tokens a 3072-wide output has too few tiles to fill 132 SMs.
+
+`prepare` returns a new model whose `blocks` is an `nnx.List` of per-layer blocks (every
+weight and every cache entry its own buffer, read in place even inside a rolled loop), with
+self-attention q|k|v and cross-attention k|v fused, and matmul weights cast to the compute
+dtype (norms and modulation tables stay fp32). Outputs equal the training layout's up to
+float rounding. It is for `inference.prefill` / `sample_actions` only: train, checkpoint and
+export the original.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from wam_jax import blocks, layers
+from wam_jax.model import WorldActionModel
+
+
+def prepare(model: WorldActionModel, *, fuse: bool = True, unstack: bool = True,
+            cast: bool = True) -> WorldActionModel:
+  """A serving copy of `model` (the original is untouched; unchanged arrays are shared)."""
+  graphdef, state = nnx.split(model)
+  served = nnx.merge(graphdef, state)  # new Variables over the same arrays
+  if cast:
+    for _, module in list(nnx.iter_modules(served)):
+      if isinstance(module, layers.Linear):
+        dtype = jnp.dtype(module.dtype)
+        module.kernel = nnx.Param(module.kernel[...].astype(dtype), **module.kernel.get_metadata())
+        if module.bias is not None:
+          module.bias = nnx.Param(module.bias[...].astype(dtype), **module.bias.get_metadata())
+  if fuse:
+    for _, module in list(nnx.iter_modules(served.blocks)):
+      if isinstance(module, blocks.DiTBlock):
+        module.fuse()
+  if unstack:
+    block_def, block_state = nnx.split(served.blocks)
+    served.blocks = nnx.List([nnx.merge(block_def, jax.tree.map(lambda a, i=i: a[i], block_state))
+                              for i in range(served.config.num_layers)])
+  return served
+
+
+def is_prepared(model: WorldActionModel) -> bool:
+  return isinstance(model.blocks, nnx.List)
+
+
+def refuse(model: WorldActionModel, what: str) -> None:
+  """Checkpoints and exports hold the training layout; a serving copy would not load back."""
+  if is_prepared(model):
+    raise ValueError(f"a serving.prepare()d model cannot be {what}: it holds per-layer, fused, "
+                     "compute-dtype weights; use the model it was prepared from")
