@@ -80,15 +80,12 @@ def build_variant(cfg, params, overrides: dict, layout: dict):
   """(prefill graphdef, loop graphdef, params) of one variant over the shared bf16 weights."""
   vcfg = dataclasses.replace(cfg, **overrides)
   loop_cfg = dataclasses.replace(vcfg, attention_impl=layout.get("loop_impl", vcfg.attention_impl))
-  graphdefs = []
-  for c in (vcfg, loop_cfg):
-    model = nnx.merge(nnx.split(nnx.eval_shape(lambda c=c: WorldActionModel(c, rngs=nnx.Rngs(0))))[0],
-                      params)
-    if layout["serve"]:
-      model = serving.prepare(model, fuse=layout["fuse"])
-    graphdef, vparams = nnx.split(model)
-    graphdefs.append(graphdef)
-  return graphdefs[0], graphdefs[1], vparams
+  prep = (lambda m: serving.prepare(m, fuse=layout["fuse"])) if layout["serve"] else (lambda m: m)
+  abstract = lambda c: nnx.eval_shape(lambda: prep(WorldActionModel(c, rngs=nnx.Rngs(0))))
+  model = nnx.merge(nnx.split(nnx.eval_shape(lambda: WorldActionModel(vcfg, rngs=nnx.Rngs(0))))[0],
+                    params)
+  graphdef, vparams = nnx.split(prep(model))
+  return graphdef, nnx.split(abstract(loop_cfg))[0], vparams
 
 
 def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | None) -> dict:

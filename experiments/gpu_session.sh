@@ -13,9 +13,9 @@ step() {  # step SECONDS command...
   echo "=== $*"; timeout "$need" "$@" 2>&1 | grep -v "^WARNING: All log messages" | tail -n 20
 }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
-# The serving layout (per-layer weights, fused projections) against the rolled baseline:
-# rolled Euler loop first (fast compile), then the cached instruction, XLA attention in the
-# action loop, the layout without fusion, and the straight-line loop (slow compile) last.
+# The serving layout (per-layer weights, fused projections) against the rolled baseline,
+# most informative first: with the cached instruction, with XLA attention in the action
+# loop, with the straight-line Euler loop (slow compile), then without each change.
 step 560 python -m experiments.bench_infer --calls 50 --trace /tmp/trace --out "$OUT/infer.jsonl" \
-  --variants "" "serve=1" "serve=1 instruction=1" "serve=1 loop_impl=xla" "serve=1 fuse=0" \
-  "serve=1 flow_unroll=1"
+  --variants "" "serve=1 instruction=1" "serve=1 instruction=1 loop_impl=xla" \
+  "serve=1 instruction=1 flow_unroll=1" "serve=1" "serve=1 fuse=0 instruction=1"
