@@ -117,7 +117,8 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
   t_pre, t_samp, t_one = times.T
   counts = count_params(vcfg)
   nbytes = {k: 2 * counts[k] for k in ("video_expert", "action_expert")}  # bf16 weights
-  pf, sf = flops.prefill_flops(vcfg, instruction_cached=layout["instruction"]), flops.action_step_flops(vcfg)
+  pf = flops.prefill_flops(vcfg, instruction_cached=layout["instruction"])
+  sf = flops.action_step_flops(vcfg)
   floor_pre = max(nbytes["video_expert"] / a.bandwidth, pf / a.peak)
   floor_step = max(nbytes["action_expert"] / a.bandwidth, sf / a.peak)
   res = {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps, "variant": variant,

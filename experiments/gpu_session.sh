@@ -15,7 +15,8 @@ step() {  # step SECONDS command...
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
 # The serving layout (per-layer weights, fused projections) against the rolled baseline,
 # most informative first: with the cached instruction, with XLA attention in the action
-# loop, with the straight-line Euler loop (slow compile), then without each change.
-step 560 python -m experiments.bench_infer --calls 50 --trace /tmp/trace --out "$OUT/infer.jsonl" \
-  --variants "" "serve=1 instruction=1" "serve=1 instruction=1 loop_impl=xla" \
-  "serve=1 instruction=1 flow_unroll=1" "serve=1" "serve=1 fuse=0 instruction=1"
+# loop, without the instruction cache, without fusion, and the straight-line Euler loop
+# (slow compile) last.
+step $(( ${BUDGET_S:-570} - 10 )) python -m experiments.bench_infer --calls 50 --trace /tmp/trace --out "$OUT/infer.jsonl" \
+  --variants "" "serve=1 instruction=1" "serve=1 instruction=1 loop_impl=xla" "serve=1" \
+  "serve=1 fuse=0 instruction=1" "serve=1 instruction=1 flow_unroll=1"

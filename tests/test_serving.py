@@ -42,15 +42,17 @@ def test_prepared_layout_is_per_layer_fused_and_leaves_the_original(tiny_cfg, ti
 
 def test_serving_layout_matches_the_training_layout(tiny_model, served, tiny_batch):
   obs = observation(tiny_batch)
-  ref, out = inference.prefill(tiny_model, obs), inference.prefill(served, obs)
-  assert isinstance(out["k"], list) and len(out["k"]) == len(served.blocks)
-  for key in ("k", "v", "ctx_k", "ctx_v"):
-    np.testing.assert_allclose(_stack(out)[key], ref[key], rtol=1e-5, atol=1e-5)
+  ref = inference.prefill(tiny_model, obs)
   prefix = jnp.where(tiny_batch["action_mask"], tiny_batch["actions"], 0.0)
   a = inference.sample_actions(tiny_model, ref, jax.random.key(3), 10, prefix, 4)
-  b = inference.sample_actions(served, out, jax.random.key(3), 10, prefix, 4)
   assert float(jnp.abs(a).max()) > 0.5  # heads randomised: a real function of the inputs
-  np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
+  assert isinstance(inference.prefill(served, obs)["k"], list)
+  for model in (served, serving.prepare(tiny_model, unstack=False)):  # fused, per-layer or not
+    out = inference.prefill(model, obs)
+    for key in ("k", "v", "ctx_k", "ctx_v"):
+      np.testing.assert_allclose(_stack(out)[key], ref[key], rtol=1e-5, atol=1e-5)
+    b = inference.sample_actions(model, out, jax.random.key(3), 10, prefix, 4)
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
 
 
 def test_bf16_serving_layout_stays_within_bf16_tolerance(tiny_cfg, tiny_batch):
@@ -114,8 +116,12 @@ def test_served_replanning_never_retraces(served, tiny_batch):
     np.testing.assert_array_equal(out[:, :d], prefix[:, :d])
 
 
-def test_serving_copy_is_neither_checkpointed_nor_exported(served, tmp_path):
-  with pytest.raises(ValueError, match="cannot be checkpointed"):
-    params_io.save_params(served, str(tmp_path / "p"))
-  with pytest.raises(ValueError, match="cannot be exported"):
-    export.torch_state_dict(served)
+def test_serving_copy_is_neither_checkpointed_nor_exported(tiny_model, served, tmp_path):
+  fused_only = serving.prepare(tiny_model, unstack=False)
+  assert serving.is_prepared(fused_only) and not serving.is_prepared(
+      serving.prepare(tiny_model, fuse=False, unstack=False))  # a cast alone exports fine
+  for model in (served, fused_only):
+    with pytest.raises(ValueError, match="cannot be checkpointed"):
+      params_io.save_params(model, str(tmp_path / "p"))
+    with pytest.raises(ValueError, match="cannot be exported"):
+      export.torch_state_dict(model)

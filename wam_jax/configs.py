@@ -71,6 +71,7 @@ class ModelConfig:
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
+  # A `serving.prepare`d model has per-layer weights and runs no layer scan at all.
   inference_unroll: int = 1
   # Unroll the Euler loop of `sample_actions`: a straight-line program with no device loop,
   # so XLA can put the whole action loop into few command buffers (CUDA graphs).
@@ -186,7 +187,8 @@ def _wam_5b() -> ModelConfig:
 def _wam_5b_serve() -> ModelConfig:
   """wam-5b for latency: layer scans and the Euler loop unrolled, so each layer's weights are
   read in place rather than copied out of the stack every step (H100 bf16: prefill + 10 steps
-  45.2 ms vs 73.1 ms rolled), for ~4 min of compile instead of ~15 s. Same parameters."""
+  45.2 ms vs 73.1 ms rolled), for ~4 min of compile instead of ~15 s. Same parameters.
+  `serving.prepare` removes the copies without unrolling (per-layer weight buffers)."""
   return dataclasses.replace(_wam_5b(), name="wam-5b-serve", inference_unroll=30,
                              flow_unroll=True)
 

@@ -52,7 +52,10 @@ def prepare(model: WorldActionModel, *, fuse: bool = True, unstack: bool = True,
 
 
 def is_prepared(model: WorldActionModel) -> bool:
-  return isinstance(model.blocks, nnx.List)
+  """Per-layer blocks or fused projections: a layout only inference reads."""
+  return isinstance(model.blocks, nnx.List) or any(
+      isinstance(m, blocks.Attention) and (m.qkv is not None or m.kv is not None)
+      for _, m in nnx.iter_modules(model.blocks))
 
 
 def refuse(model: WorldActionModel, what: str) -> None:
