@@ -68,3 +68,14 @@ def test_kernel_check_runs_on_tiny():
   rows = check_kernels.main(check_kernels.Args(preset="tiny", choices=("groups:xla:float32",
                                                                        "groups:xla:bfloat16")))
   assert rows[0]["rel_video"] < 1e-5 and 1e-4 < rows[1]["rel_video"] < 5e-2
+
+
+def test_kernel_families_name_the_gemm_shape():
+  from experiments import trace_summary
+  hlo = ("  %gemm_fusion_dot.2453 = bf16[32,9216]{1,0} fusion(%a, %b), kind=kCustom\n"
+         "  ROOT loop_add_fusion.7 = f32[1,32,80]{2,1,0} fusion(%c)\n")
+  shapes = trace_summary.hlo_shapes(hlo)
+  assert shapes == {"gemm_fusion_dot_2453": "bf16[32,9216]", "loop_add_fusion_7": "f32[1,32,80]"}
+  assert trace_summary.kernel_family("gemm_fusion_dot_2453", shapes) == "gemm_fusion_dot bf16[32,9216]"
+  assert trace_summary.kernel_family("input_concatenate_fusion_600") == "input_concatenate_fusion"
+  assert trace_summary.kernel_family("memcpy128") == "memcpy128"
