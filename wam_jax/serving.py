@@ -37,9 +37,9 @@ def prepare(model: WorldActionModel, *, fuse: bool = True, unstack: bool = True,
     for _, module in list(nnx.iter_modules(served)):
       if isinstance(module, layers.Linear):
         dtype = jnp.dtype(module.dtype)
-        module.kernel = nnx.Param(module.kernel[...].astype(dtype), **module.kernel.get_metadata())
+        module.kernel = module.kernel.replace(module.kernel[...].astype(dtype))
         if module.bias is not None:
-          module.bias = nnx.Param(module.bias[...].astype(dtype), **module.bias.get_metadata())
+          module.bias = module.bias.replace(module.bias[...].astype(dtype))
   if fuse:
     for _, module in list(nnx.iter_modules(served.blocks)):
       if isinstance(module, blocks.DiTBlock):
