@@ -35,6 +35,8 @@ def test_prepared_layout_is_per_layer_fused_and_leaves_the_original(tiny_cfg, ti
                                 tiny_model.blocks.video.self_attn.k.kernel[...][2])
   cross = served.blocks[0].action.cross_attn
   assert cross.q is not None and cross.kv.kernel.shape == (tiny_cfg.action_dim, 2 * tiny_cfg.action_dim)
+  with pytest.raises(ValueError, match="already in the serving layout"):
+    serving.prepare(served)
   # The original keeps the stacked, unfused training layout.
   assert tiny_model.blocks.video.self_attn.q.kernel.shape[0] == tiny_cfg.num_layers
   assert tiny_model.blocks.video.self_attn.qkv is None

@@ -31,6 +31,8 @@ from wam_jax.model import WorldActionModel
 def prepare(model: WorldActionModel, *, fuse: bool = True, unstack: bool = True,
             cast: bool = True) -> WorldActionModel:
   """A serving copy of `model` (the original is untouched; unchanged arrays are shared)."""
+  if is_prepared(model):
+    raise ValueError("model is already in the serving layout; prepare the training-layout model")
   graphdef, state = nnx.split(model)
   served = nnx.merge(graphdef, state)  # new Variables over the same arrays
   if cast:
