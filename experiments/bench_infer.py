@@ -77,7 +77,7 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
 
 
 def build_variant(cfg, params, overrides: dict, layout: dict):
-  """(prefill graphdef, loop graphdef, params) of one variant over the shared bf16 weights."""
+  """(config, prefill graphdef, loop graphdef, params) of one variant over the shared weights."""
   vcfg = dataclasses.replace(cfg, **overrides)
   loop_cfg = dataclasses.replace(vcfg, attention_impl=layout.get("loop_impl", vcfg.attention_impl))
   prep = (lambda m: serving.prepare(m, fuse=layout["fuse"])) if layout["serve"] else (lambda m: m)
@@ -85,13 +85,12 @@ def build_variant(cfg, params, overrides: dict, layout: dict):
   model = nnx.merge(nnx.split(nnx.eval_shape(lambda: WorldActionModel(vcfg, rngs=nnx.Rngs(0))))[0],
                     params)
   graphdef, vparams = nnx.split(prep(model))
-  return graphdef, nnx.split(abstract(loop_cfg))[0], vparams
+  return vcfg, graphdef, nnx.split(abstract(loop_cfg))[0], vparams
 
 
 def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | None) -> dict:
   overrides, layout, options = parse_variant(variant)
-  pre_def, loop_def, params = build_variant(cfg, params, overrides, layout)
-  vcfg = dataclasses.replace(cfg, **overrides)
+  vcfg, pre_def, loop_def, params = build_variant(cfg, params, overrides, layout)
   obs, obs2 = obs_pair
   ins = None
   if layout["instruction"]:  # once per episode, outside the timed calls

@@ -112,14 +112,21 @@ class WorldActionModel(nnx.Module):
 
     The 512 T5 slots stay unmasked, zero-padded prompt positions included, as in Wan.
     """
+    ctx = jnp.concatenate([self.text_tokens(obs["t5_embedding"]), self.video_proprio(obs)], 1)
+    return (_pad_context(ctx, self.config.video_ctx_len),
+            jnp.full(ctx.shape[:1], ctx.shape[1], jnp.int32))
+
+  def text_tokens(self, t5_BSD: jax.Array) -> jax.Array:
+    """The embedded T5 part of C^v, [B, t5_len, D] fp32."""
     cfg = self.config
-    t5 = obs["t5_embedding"]
-    if t5.shape[1:] != (cfg.t5_len, cfg.text_dim):
-      raise ValueError(f"t5_embedding of shape {t5.shape} must be [B, {cfg.t5_len}, "
+    if t5_BSD.shape[1:] != (cfg.t5_len, cfg.text_dim):
+      raise ValueError(f"t5_embedding of shape {t5_BSD.shape} must be [B, {cfg.t5_len}, "
                        f"{cfg.text_dim}] (zero-padded to t5_len, as Wan does)")
-    ctx = jnp.concatenate([self.text_embedding(t5).astype(jnp.float32),
-                           self.video_state(obs["state"])[:, None].astype(jnp.float32)], 1)
-    return _pad_context(ctx, cfg.video_ctx_len), jnp.full(ctx.shape[:1], ctx.shape[1], jnp.int32)
+    return self.text_embedding(t5_BSD).astype(jnp.float32)
+
+  def video_proprio(self, obs: Mapping[str, jax.Array]) -> jax.Array:
+    """The proprio token closing C^v, [B, 1, D] fp32."""
+    return self.video_state(obs["state"])[:, None].astype(jnp.float32)
 
   def action_context(self, obs: Mapping[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
     """[proprio token; valid VLM tokens; padding] (multiple of 64) and its valid length.
@@ -251,11 +258,7 @@ class WorldActionModel(nnx.Module):
     """The instruction's share of a prefill: per-layer video cross-attention K/V of the T5
     tokens. Constant over an episode, so a controller computes it once and hands it to every
     `prefill` (15% of the prefill's FLOPs at full size)."""
-    cfg = self.config
-    if t5_BSD.shape[1:] != (cfg.t5_len, cfg.text_dim):
-      raise ValueError(f"t5_embedding of shape {t5_BSD.shape} must be [B, {cfg.t5_len}, "
-                       f"{cfg.text_dim}] (zero-padded to t5_len, as Wan does)")
-    text = self.text_embedding(t5_BSD).astype(jnp.float32)
+    text = self.text_tokens(t5_BSD)
     _, (k, v) = self._layer_loop(lambda blk, c, _: (c, blk.video.context_kv(text)), None)
     return {"text_k": k, "text_v": v}
 
@@ -277,7 +280,7 @@ class WorldActionModel(nnx.Module):
       text = None
     else:
       video, _ = self.video_stream(obs, jnp.zeros((b, 4)), [0, 1, 2, 2], context=False)
-      proprio = self.video_state(obs["state"])[:, None].astype(jnp.float32)
+      proprio = self.video_proprio(obs)
       text = (instruction["text_k"], instruction["text_v"])
     ctx_a, ctx_len_a = self.action_context(obs)
     layout = attention.prefill_layout(p)
