@@ -8,8 +8,8 @@ Parameters are built once and cast to bf16 (inference reads them once per call);
 variant is compiled and timed against the same weights. A variant is space-separated
 `key=value`: `unroll` (layer-scan unroll), `flow_unroll`, `serve` (the `serving.prepare`
 layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
-`instruction` (prefill with the episode's cached instruction K/V), `loop_impl` (attention
-implementation of the action loop alone), or an `xla_*` compiler option for that compile. Reports
+`instruction` (prefill with the episode's cached instruction K/V), `loop_impl` (the config's
+`action_attention_impl`), or an `xla_*` compiler option for that compile. Reports
 p50/p99 over `--calls` timed calls after warm-up, each blocked on, next to its floors: weight
 bytes over the measured copy bandwidth and FLOPs over the measured matmul rate. `--trace`
 profiles each variant and adds device busy time and the top kernels to its row.
@@ -70,50 +70,57 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
     elif key in ("serve", "fuse", "instruction"):
       layout[key] = bool(int(value))
     elif key == "loop_impl":
-      layout["loop_impl"] = value
+      overrides["action_attention_impl"] = value
     else:
       raise ValueError(f"unknown variant key {key!r} in {text!r} ({', '.join(VARIANT_KEYS)})")
   return overrides, layout, options
 
 
-def build_variant(cfg, params, overrides: dict, layout: dict):
-  """(config, prefill graphdef, loop graphdef, params) of one variant over the shared weights."""
+def build_variant(cfg, params, overrides: dict, layout: dict, steps: int, options: dict):
+  """(config, planner of `steps`, planner of one step) of one variant over the shared weights."""
   vcfg = dataclasses.replace(cfg, **overrides)
-  loop_cfg = dataclasses.replace(vcfg, attention_impl=layout.get("loop_impl", vcfg.attention_impl))
-  prep = (lambda m: serving.prepare(m, fuse=layout["fuse"])) if layout["serve"] else (lambda m: m)
-  abstract = lambda c: nnx.eval_shape(lambda: prep(WorldActionModel(c, rngs=nnx.Rngs(0))))
   model = nnx.merge(nnx.split(nnx.eval_shape(lambda: WorldActionModel(vcfg, rngs=nnx.Rngs(0))))[0],
                     params)
-  graphdef, vparams = nnx.split(prep(model))
-  return vcfg, graphdef, nnx.split(abstract(loop_cfg))[0], vparams
+  if layout["serve"]:
+    model = serving.prepare(model, fuse=layout["fuse"])
+  make = lambda n: inference.Planner(model, n, prepare=False, compiler_options=options or None)
+  return vcfg, make(steps), make(1)
+
+
+def aot(jitted, *args):
+  """(executable, compile seconds) of a Planner entry point for these arguments."""
+  t0 = time.perf_counter(); compiled = jitted.lower(*args).compile()
+  return compiled, time.perf_counter() - t0
 
 
 def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | None) -> dict:
   overrides, layout, options = parse_variant(variant)
-  vcfg, pre_def, loop_def, params = build_variant(cfg, params, overrides, layout)
+  vcfg, planner, one = build_variant(cfg, params, overrides, layout, a.steps, options)
   obs, obs2 = obs_pair
-  ins = None
-  if layout["instruction"]:  # once per episode, outside the timed calls
-    ins = jax.jit(lambda p, t: inference.instruction_fn(pre_def, p, t))(params, obs["t5_embedding"])
-  pre = jax.jit(lambda p, o, i: inference.prefill_fn(pre_def, p, o, i))
-  samp = jax.jit(lambda p, c, r: inference.sample_fn(loop_def, p, c, r, None, 0, num_steps=a.steps))
-  one = jax.jit(lambda p, c, r: inference.sample_fn(loop_def, p, c, r, None, 0, num_steps=1))
-  t0 = time.perf_counter(); pre_c = pre.lower(params, obs, ins).compile(options or None)
-  c_pre = time.perf_counter() - t0
-  cache = pre_c(params, obs, ins)
-  t0 = time.perf_counter(); samp_c = samp.lower(params, cache, jax.random.key(0)).compile(options or None)
-  c_samp = time.perf_counter() - t0
-  one_c = one.lower(params, cache, jax.random.key(0)).compile(options or None)
-  actions = np.asarray(samp_c(params, cache, jax.random.key(0)), np.float32)
+  w, key, n0 = planner.leaves, jax.random.key, jnp.int32(0)
+  # The episode's instruction K/V, once, outside the timed calls.
+  ins = planner.instruction(obs["t5_embedding"]) if layout["instruction"] else None
+  pre_c, c_pre = aot(planner._prefill, w, obs, ins)
+  cache = pre_c(w, obs, ins)
+  samp_c, c_samp = aot(planner._sample, w, cache, key(0), None, n0)
+  one_c, _ = aot(one._sample, w, cache, key(0), None, n0)
+  plan_c, c_plan = aot(planner._plan, w, obs, ins, key(0), None, n0)
+  actions = np.asarray(samp_c(w, cache, key(0), None, n0), np.float32)
 
   def call(i):
-    t0 = time.perf_counter(); c = pre_c(params, obs if i % 2 else obs2, ins); jax.block_until_ready(c)
-    t1 = time.perf_counter(); x = samp_c(params, c, jax.random.key(i)); jax.block_until_ready(x)
-    t2 = time.perf_counter(); y = one_c(params, c, jax.random.key(i)); jax.block_until_ready(y)
-    return t1 - t0, t2 - t1, time.perf_counter() - t2
+    o = obs if i % 2 else obs2
+    t0 = time.perf_counter(); c = pre_c(w, o, ins); jax.block_until_ready(c)
+    t1 = time.perf_counter(); jax.block_until_ready(samp_c(w, c, key(i), None, n0))
+    t2 = time.perf_counter(); jax.block_until_ready(one_c(w, c, key(i), None, n0))
+    # The same loop on the first call's cache: the fresh-cache time above minus this one is
+    # what new buffer addresses cost (command buffers updated per call).
+    t3 = time.perf_counter(); jax.block_until_ready(samp_c(w, cache, key(i), None, n0))
+    # Prefill and loop as one program (`Planner.plan`: one dispatch instead of two).
+    t4 = time.perf_counter(); jax.block_until_ready(plan_c(w, o, ins, key(i), None, n0))
+    return t1 - t0, t2 - t1, t3 - t2, t4 - t3, time.perf_counter() - t4
 
   times = np.array([call(i) for i in range(a.calls + 5)][5:])
-  t_pre, t_samp, t_one = times.T
+  t_pre, t_samp, t_one, t_same, t_plan = times.T
   counts = count_params(vcfg)
   nbytes = {k: 2 * counts[k] for k in ("video_expert", "action_expert")}  # bf16 weights
   pf = flops.prefill_flops(vcfg, instruction_cached=layout["instruction"])
@@ -123,18 +130,20 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
   res = {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps, "variant": variant,
          "prefill_ms_p50": pct(t_pre, 50), "prefill_ms_p99": pct(t_pre, 99),
          "loop_ms_p50": pct(t_samp, 50), "loop_ms_p99": pct(t_samp, 99),
-         "one_step_call_ms_p50": pct(t_one, 50),
+         "one_step_call_ms_p50": pct(t_one, 50), "loop_same_cache_ms_p50": pct(t_same, 50),
          "per_step_ms": round((pct(t_samp, 50) - pct(t_one, 50)) / max(a.steps - 1, 1), 3),
          "total_ms_p50": pct(t_pre + t_samp, 50), "total_ms_p99": pct(t_pre + t_samp, 99),
+         "plan_ms_p50": pct(t_plan, 50), "plan_ms_p99": pct(t_plan, 99),
          "floor_prefill_ms": round(1e3 * floor_pre, 2), "floor_step_ms": round(1e3 * floor_step, 3),
          "floor_total_ms": round(1e3 * (floor_pre + a.steps * floor_step), 2),
          "compile_prefill_s": round(c_pre, 1), "compile_loop_s": round(c_samp, 1),
+         "compile_plan_s": round(c_plan, 1),
          "hlo_prefill": trace_summary.hlo_stats(pre_c), "hlo_loop": trace_summary.hlo_stats(samp_c),
          "actions": actions}
   if trace_dir:
     os.makedirs(trace_dir, exist_ok=True)
-    for name, fn, compiled in (("prefill", lambda: pre_c(params, obs, ins), pre_c),
-                               ("loop", lambda: samp_c(params, cache, jax.random.key(1)), samp_c)):
+    for name, fn, compiled in (("prefill", lambda: pre_c(w, obs, ins), pre_c),
+                               ("loop", lambda: samp_c(w, cache, key(1), None, n0), samp_c)):
       d = tempfile.mkdtemp(dir=trace_dir, prefix=name + "-")
       with jax.profiler.trace(d, create_perfetto_trace=True):
         for _ in range(3):

@@ -5,8 +5,8 @@ training canvas and encoded (anchor = the first frame, recent = 32 steps back, c
 the state goes to the canonical space and is normalised with the checkpoint's statistics,
 the instruction through the text encoder and the video expert's cross-attention K/V (both
 cached per episode) and, with the current latent, through the VLM stand-in. The model runs in
-the serving layout (`serving.prepare`). One jitted `prefill` + `sample_actions` over the batch gives
-normalised canonical chunks; they are unnormalised and mapped to the embodiment's native
+the serving layout through `inference.Planner`: one device call (prefill + Euler loop) over
+the batch gives normalised canonical chunks; they are unnormalised and mapped to the embodiment's native
 actions (target poses chained along the chunk). With `prefix_len` d > 0 the next plan holds the d actions of the previous chunk
 that would have run next (hard RTC prefix). Noise keys are per episode and plan, so an
 episode's actions do not depend on what else is in the batch.
@@ -25,7 +25,7 @@ from flax import nnx
 from checkpoints.manager import TrainCheckpointer
 from input_pipeline import canvas, embodiments, fields, normalization, stand_ins
 from input_pipeline.window import WindowConfig
-from wam_jax import configs, inference, serving, train
+from wam_jax import configs, inference, train
 from wam_jax.model import WorldActionModel
 
 
@@ -89,15 +89,10 @@ class ModelPolicy:
       raise ValueError(f"prefix_len {prefix_len} must be in [0, {self.horizon})")
     self.recent_offset = WindowConfig().recent_offset
     self.action_mask = np.broadcast_to(self.emb.action_mask, (self.horizon, cfg.canonical_dim))
-    graphdef, params = nnx.split(serving.prepare(model))  # per-layer, fused weights
-    self._instruction = jax.jit(lambda p, t: inference.instruction_fn(graphdef, p, t))
-    self._prefill = jax.jit(lambda p, o, i: inference.prefill_fn(graphdef, p, o, i))
+    self.planner = inference.Planner(model, num_steps=flow_steps)  # serving layout, one call
     base = jax.random.key(seed)
-    # One noise key per episode and plan, derived inside the jitted call (no per-row dispatch).
-    self._sample = jax.jit(lambda p, c, ids, x, n: inference.sample_fn(
-        graphdef, p, c, jax.vmap(lambda i: jax.random.fold_in(base, i))(ids), x, n,
-        num_steps=flow_steps))
-    self._params = params
+    # One noise key per episode and plan (a row's noise does not depend on its batch).
+    self._keys = jax.jit(jax.vmap(lambda i: jax.random.fold_in(base, i)))
 
   @classmethod
   def from_workdir(cls, workdir: str, embodiment: str, view_keys: dict[str, str],
@@ -115,7 +110,7 @@ class ModelPolicy:
     instructions = [env.instruction for env in envs]
     self._instructions = instructions
     self._t5 = self.text(instructions)
-    self._text_kv = self._instruction(self._params, self._t5)  # once per episode
+    self._text_kv = self.planner.instruction(self._t5)  # once per episode
     self._latents = [{} for _ in specs]      # env step -> latent, per episode
     self._last, self._plans, self._t = None, 0, 0
 
@@ -149,9 +144,8 @@ class ModelPolicy:
       d = min(self.prefix_len, h - executed)
       prefix[:, :d] = self._last[:, executed:executed + d]
     ids = np.array([s.seed * 100_003 + self._plans for s in self._specs], np.uint32)
-    cache = self._prefill(self._params, batch, self._text_kv)
-    chunk = np.asarray(self._sample(self._params, cache, ids, jnp.asarray(prefix),
-                                    jnp.asarray(d, jnp.int32)))
+    chunk = np.asarray(self.planner.plan(batch, self._keys(ids), self._text_kv,
+                                         jnp.asarray(prefix), d))
     self._last, self._plans = chunk, self._plans + 1
     canonical = normalization.unnormalize(chunk, self.stats.action, self.stats.mode)
     return to_native(self.emb, canonical, np.stack([o["state"] for o in obs]))

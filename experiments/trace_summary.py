@@ -55,9 +55,24 @@ def _ranked(durations: dict[str, list[float]], calls: int, top: int) -> list[dic
           for n, d in ranked]
 
 
+def idle_gaps(spans: list[tuple[float, float]], calls: int, long_us: float = 100.0) -> dict:
+  """Device idle time between kernels (ms per call), split at `long_us`: short gaps are launch
+  latency inside a call, long ones host work (dispatch, graph updates) before or between."""
+  gaps, end = [], None
+  for a, b in sorted(spans):
+    if end is not None and a > end:
+      gaps.append(a - end)
+    end = b if end is None else max(end, b)
+  short = [g for g in gaps if g < long_us]
+  long = [g for g in gaps if g >= long_us]
+  return {"short_ms": round(sum(short) / calls / 1e3, 3), "short_count": round(len(short) / calls, 1),
+          "long_ms": round(sum(long) / calls / 1e3, 3), "long_count": round(len(long) / calls, 1),
+          "largest_ms": round(max(gaps, default=0.0) / 1e3, 3)}
+
+
 def summarize(path: str, calls: int = 1, top: int = 10, hlo_text: str | None = None) -> dict:
-  """Per-call kernel count, busy and span time (ms), and the top kernels by total time, by
-  name and by family (numeric suffix dropped)."""
+  """Per-call kernel count, busy and span time (ms), idle gaps, the top kernels by total time
+  (by name and by family, numeric suffix dropped) and the top host-side events."""
   with gzip.open(path, "rt") as fh:
     data = json.load(fh)
   events = data["traceEvents"] if isinstance(data, dict) else data
@@ -74,12 +89,18 @@ def summarize(path: str, calls: int = 1, top: int = 10, hlo_text: str | None = N
     by_name[e["name"]].append(e.get("dur", 0.0))
     by_family[kernel_family(e["name"], shapes)].append(e.get("dur", 0.0))
   span = max(b for _, b in spans) - min(a for a, _ in spans)
+  host: dict[str, list[float]] = collections.defaultdict(list)
+  for e in events:
+    if e.get("ph") == "X" and e.get("pid") not in device_pids:
+      host[re.sub(r"([._]\d+)+$", "", e["name"])].append(e.get("dur", 0.0))
   return {
       "device_events": len(kernels) // calls,
       "busy_ms": round(_union_us(spans) / calls / 1e3, 3),
       "span_ms": round(span / calls / 1e3, 3),
       "top": _ranked(by_name, calls, top),
       "top_families": _ranked(by_family, calls, top),
+      "gaps": idle_gaps(spans, calls),
+      "host_top": _ranked(host, calls, top),
   }
 
 

@@ -47,8 +47,8 @@ def test_variant_parsing():
   assert bench_infer.parse_variant("unroll=30 flow_unroll=1 xla_gpu_graph_min_graph_size=1") == (
       {"inference_unroll": 30, "flow_unroll": True},
       {"serve": False, "fuse": True, "instruction": False}, {"xla_gpu_graph_min_graph_size": "1"})
-  assert bench_infer.parse_variant("serve=1 fuse=0 instruction=1 loop_impl=xla")[1] == {
-      "serve": True, "fuse": False, "instruction": True, "loop_impl": "xla"}
+  assert bench_infer.parse_variant("serve=1 fuse=0 instruction=1 loop_impl=xla")[:2] == (
+      {"action_attention_impl": "xla"}, {"serve": True, "fuse": False, "instruction": True})
   with pytest.raises(ValueError, match="unknown variant key"):
     bench_infer.parse_variant("unrol=3")
 
@@ -79,3 +79,12 @@ def test_kernel_families_name_the_gemm_shape():
   assert trace_summary.kernel_family("gemm_fusion_dot_2453", shapes) == "gemm_fusion_dot bf16[32,9216]"
   assert trace_summary.kernel_family("input_concatenate_fusion_600") == "input_concatenate_fusion"
   assert trace_summary.kernel_family("memcpy128") == "memcpy128"
+
+
+def test_idle_gaps_split_launch_latency_from_host_stalls():
+  from experiments import trace_summary
+  # Two calls of three kernels (us): 6 us launch gaps inside a call, a 400 us stall between.
+  spans = [(0, 10), (16, 30), (25, 40), (440, 450), (456, 470), (476, 480)]
+  g = trace_summary.idle_gaps(spans, calls=2)
+  assert g == {"short_ms": 0.009, "short_count": 1.5, "long_ms": 0.2, "long_count": 0.5,
+               "largest_ms": 0.4}

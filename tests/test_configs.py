@@ -52,7 +52,7 @@ def test_presets_are_frozen_and_validated():
 
 def test_serving_preset_only_changes_execution():
   base, serve = configs.get("wam-5b"), configs.get("wam-5b-serve")
-  assert serve.inference_unroll == serve.num_layers and serve.flow_unroll
-  same = lambda c: dataclasses.replace(c, name="x", inference_unroll=1, flow_unroll=False)
+  assert serve.action_attention_impl == "xla"
+  same = lambda c: dataclasses.replace(c, name="x", action_attention_impl=None)
   assert same(serve) == same(base)                # parameters and layout identical
   assert count_params(serve) == count_params(base)

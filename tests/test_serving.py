@@ -91,6 +91,20 @@ def test_rolled_action_loop_reads_per_layer_weights_in_place(tiny_model, served,
   assert all(s.count(",") == 0 for s in sliced_shapes(served))  # scalars only
 
 
+def test_action_loop_writes_its_kv_slots_in_place(tiny_cfg, served, tiny_batch):
+  """Each step writes its H_a action rows into the carried K/V slots (an in-place update);
+  the 4P + H_a rows are laid out once per call, not concatenated again at every step."""
+  obs = observation(jax.tree.map(lambda x: x[:1], tiny_batch))
+  graphdef, params = nnx.split(served)
+  cache = inference.prefill(served, obs)
+  loop = jax.jit(lambda p, c, r: inference.sample_fn(graphdef, p, c, r, None, 0, num_steps=4))
+  text = loop.lower(params, cache, jax.random.key(0)).compile().as_text()
+  rows = 4 * tiny_cfg.tokens_per_frame + tiny_cfg.action_horizon
+  ops = re.findall(rf"= \w+\[1,{rows},[\d,]+\]\S* ([\w-]+)\(", text)  # ops yielding K/V slots
+  assert ops.count("dynamic-update-slice") == ops.count("pad") == 2 * tiny_cfg.num_layers
+  assert "concatenate" not in ops and "copy" not in ops
+
+
 def test_instruction_cache_equals_a_full_prefill(tiny_model, served, tiny_batch):
   obs = observation(tiny_batch)
   for model in (tiny_model, served):
@@ -127,3 +141,23 @@ def test_serving_copy_is_neither_checkpointed_nor_exported(tiny_model, served, t
       params_io.save_params(model, str(tmp_path / "p"))
     with pytest.raises(ValueError, match="cannot be exported"):
       export.torch_state_dict(model)
+
+
+def test_planner_plans_in_one_call_what_prefill_and_sample_give(tiny_model, tiny_batch):
+  """`Planner.plan` (prefill + loop as one program, serving layout) equals the two-call path
+  on the training layout, with a cached instruction and an RTC prefix; replanning with a new
+  observation or prefix length never retraces."""
+  obs = observation(tiny_batch)
+  prefix = jnp.where(tiny_batch["action_mask"], tiny_batch["actions"], 0.0)
+  ref = inference.sample_actions(tiny_model, inference.prefill(tiny_model, obs), jax.random.key(5),
+                                 6, prefix, 3)
+  planner = inference.Planner(tiny_model, num_steps=6)
+  ins = planner.instruction(obs["t5_embedding"])
+  out = planner.plan(obs, jax.random.key(5), ins, prefix, 3)
+  assert rel_err(out, ref) < 1e-5
+  np.testing.assert_array_equal(out[:, :3], prefix[:, :3])
+  moved = planner.plan(dict(obs, state=obs["state"] + 1), jax.random.key(5), ins, prefix, 7)
+  assert rel_err(moved, out) > 1e-3
+  two = planner.sample(planner.prefill(obs, ins), jax.random.key(5), prefix, 3)
+  assert rel_err(two, out) < 1e-6
+  assert planner._plan._cache_size() == 1

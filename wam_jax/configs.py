@@ -68,6 +68,10 @@ class ModelConfig:
   param_dtype: str = "float32"
   attention_kernel: AttentionKernel = "groups"
   attention_impl: str | None = None  # None (XLA picks), "xla" or "cudnn"
+  # The action loop's attention (32 queries against 4P + 32 keys, and the action context):
+  # decode-shaped, where cuDNN's flash tiles of 64-128 queries are mostly idle (H100: XLA's
+  # attention made 10 steps 2.7 ms faster). None: the same as `attention_impl`.
+  action_attention_impl: str | None = None
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
@@ -185,12 +189,14 @@ def _wam_5b() -> ModelConfig:
 
 
 def _wam_5b_serve() -> ModelConfig:
-  """wam-5b for latency: layer scans and the Euler loop unrolled, so each layer's weights are
-  read in place rather than copied out of the stack every step (H100 bf16: prefill + 10 steps
-  45.2 ms vs 73.1 ms rolled), for ~4 min of compile instead of ~15 s. Same parameters.
-  `serving.prepare` removes the copies without unrolling (per-layer weight buffers)."""
-  return dataclasses.replace(_wam_5b(), name="wam-5b-serve", inference_unroll=30,
-                             flow_unroll=True)
+  """wam-5b for latency, to run through `inference.Planner` (the serving layout: per-layer,
+  fused bf16 weights, so no unrolling is needed): XLA's attention in the action loop.
+
+      planner = inference.Planner(WorldActionModel(configs.get("wam-5b-serve"), rngs=...))
+
+  H100 bf16, batch 1: prefill + 10 steps 44.5 ms (the training layout rolled: 71.8 ms), with
+  ~20 s of compile (the earlier unrolled preset: 45.2 ms for ~4 min). Same parameters."""
+  return dataclasses.replace(_wam_5b(), name="wam-5b-serve", action_attention_impl="xla")
 
 
 def _tiny() -> ModelConfig:

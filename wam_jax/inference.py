@@ -4,18 +4,23 @@
 rng, num_steps, prefix=None, prefix_len=0)`; `instruction(model, t5)` once per episode
 caches the instruction's cross-attention K/V for every later prefill. All are thin wrappers
 over pure functions of (graphdef, params, ...) jitted once per graph definition: shapes are
-fixed, `prefix_len` is traced, so replanning with a different prefix never recompiles. For
-latency, pass a `serving.prepare`d model (per-layer, fused, compute-dtype weights).
+fixed, `prefix_len` is traced, so replanning with a different prefix never recompiles.
+
+These wrappers split the model on every call (~50 ms of Python at 30 layers). A control
+loop uses `Planner`: the serving layout split once, and `plan` = prefill + Euler loop in
+one device call (one dispatch of ~1,400 weight buffers instead of two).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from wam_jax import serving
 from wam_jax.model import WorldActionModel
 
 
@@ -39,17 +44,74 @@ def sample_fn(graphdef, params, cache: Mapping[str, jax.Array], rng: jax.Array, 
   sigmas = jnp.linspace(1.0, 0.0, num_steps + 1)
   x = jnp.where(hold, prefix, _noise(rng, mask.shape))
 
-  def step(i, x):
+  def step(i, carry):  # the K/V slots ride in the carry: each step overwrites its action rows
+    x, kv = carry
     sigma = jnp.where(hold[..., 0], 0.0, sigmas[i])
-    v = model.action_velocity(cache, x, sigma)
-    return jnp.where(hold, prefix, x + (sigmas[i + 1] - sigmas[i]) * v)
+    v, kv = model.action_velocity_slots(cache, kv, x, sigma)
+    return jnp.where(hold, prefix, x + (sigmas[i + 1] - sigmas[i]) * v), kv
 
+  carry = (x, model.action_slots(cache))
   if model.config.flow_unroll:  # straight-line: no device loop left in the program
     for i in range(num_steps):
-      x = step(i, x)
+      carry = step(i, carry)
   else:
-    x = jax.lax.fori_loop(0, num_steps, step, x)
-  return x * mask
+    carry = jax.lax.fori_loop(0, num_steps, step, carry)
+  return carry[0] * mask
+
+
+def plan_fn(graphdef, params, observation: Mapping[str, jax.Array],
+            instruction: Mapping[str, jax.Array] | None, rng: jax.Array, prefix, prefix_len,
+            *, num_steps: int) -> jax.Array:
+  """Prefill and Euler loop as one program: the cache never leaves the device call."""
+  cache = prefill_fn(graphdef, params, observation, instruction)
+  return sample_fn(graphdef, params, cache, rng, prefix, prefix_len, num_steps=num_steps)
+
+
+class Planner:
+  """A model's inference, split once and jitted per entry point, for a control loop.
+
+  `planner.plan(obs, rng, instruction=planner.instruction(t5))` returns the action chunk of
+  one observation in one device call; `prefill` / `sample` split it for callers that reuse a
+  cache. The model is put in the serving layout unless it already is (`prepare=False`
+  keeps the layout given, e.g. the training layout to compare against). The weights are held
+  as a flat list of arrays: an nnx.State would be flattened in Python on every call (1,357
+  leaves at 30 layers: ~1.7 ms per call on a 2-core CPU, 0.3 ms as a list).
+  """
+
+  def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,
+               compiler_options: Mapping[str, object] | None = None):
+    if prepare and not serving.is_prepared(model):
+      model = serving.prepare(model)
+    graphdef, params = nnx.split(model)
+    self.leaves, treedef = jax.tree.flatten(params)
+    self.config, self.num_steps = model.config, num_steps
+    merged = lambda leaves: jax.tree.unflatten(treedef, leaves)
+    jit = functools.partial(jax.jit, compiler_options=compiler_options)
+    self._instruction = jit(lambda w, t5: instruction_fn(graphdef, merged(w), t5))
+    self._prefill = jit(lambda w, o, i: prefill_fn(graphdef, merged(w), o, i))
+    self._sample = jit(lambda w, c, r, x, n: sample_fn(graphdef, merged(w), c, r, x, n,
+                                                       num_steps=num_steps))
+    self._plan = jit(lambda w, o, i, r, x, n: plan_fn(graphdef, merged(w), o, i, r, x, n,
+                                                      num_steps=num_steps))
+
+  def instruction(self, t5_BSD: jax.Array) -> dict[str, jax.Array]:
+    return self._instruction(self.leaves, t5_BSD)
+
+  def prefill(self, observation, instruction=None) -> dict[str, jax.Array]:
+    return self._prefill(self.leaves, dict(observation), _maybe_dict(instruction))
+
+  def sample(self, cache, rng: jax.Array, prefix=None, prefix_len=0) -> jax.Array:
+    return self._sample(self.leaves, dict(cache), rng, prefix, jnp.asarray(prefix_len, jnp.int32))
+
+  def plan(self, observation, rng: jax.Array, instruction=None, prefix=None,
+           prefix_len=0) -> jax.Array:
+    """[B, H_a, 80] normalized canonical chunk for `observation`; `rng`: one key or [B]."""
+    return self._plan(self.leaves, dict(observation), _maybe_dict(instruction), rng, prefix,
+                      jnp.asarray(prefix_len, jnp.int32))
+
+
+def _maybe_dict(x):
+  return None if x is None else dict(x)
 
 
 def _noise(rng: jax.Array, shape) -> jax.Array:
@@ -68,8 +130,7 @@ _sample_jit = jax.jit(sample_fn, static_argnums=0, static_argnames=("num_steps",
 def prefill(model: WorldActionModel, observation: Mapping[str, jax.Array],
             instruction: Mapping[str, jax.Array] | None = None) -> dict[str, jax.Array]:
   graphdef, params = nnx.split(model)
-  return _prefill_jit(graphdef, params, dict(observation),
-                      None if instruction is None else dict(instruction))
+  return _prefill_jit(graphdef, params, dict(observation), _maybe_dict(instruction))
 
 
 def instruction(model: WorldActionModel, t5_BSD: jax.Array) -> dict[str, jax.Array]:

@@ -303,18 +303,31 @@ class WorldActionModel(nnx.Module):
   def action_velocity(self, cache: Mapping[str, jax.Array], actions_BTA: jax.Array,
                       sigma_BT: jax.Array) -> jax.Array:
     """The action expert alone against the cache: velocity [B, H_a, 80]."""
+    return self.action_velocity_slots(cache, (cache["k"], cache["v"]), actions_BTA, sigma_BT)[0]
+
+  def action_slots(self, cache: Mapping[str, jax.Array]):
+    """Per-layer self-attention K/V with H_a empty slots after the 4P cached prefix rows."""
+    pad = lambda x: jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [(0, self.config.action_horizon),
+                                                           (0, 0), (0, 0)])
+    return jax.tree.map(pad, (cache["k"], cache["v"]))
+
+  def action_velocity_slots(self, cache: Mapping[str, jax.Array], kv, actions_BTA: jax.Array,
+                            sigma_BT: jax.Array):
+    """`action_velocity` over given K/V; on `action_slots(cache)` each layer writes its action
+    K/V into the slots, and the written slots come back to carry into the next step, so an
+    Euler loop updates them in place. -> (velocity [B, H_a, 80], K/V)."""
     cfg = self.config
     e, e0 = self.action_time(sigma_BT)
     cos, sin = rope.tables(rope.action_positions(cfg), cfg.head_dim, cfg.rope_theta)
     stream = blocks.Stream(e0, cos, sin, None, cache["ctx_len"])
     x_a = self.action_tokens(actions_BTA, cache["action_mask"])
 
-    def layer(blk, xa, kv):
-      k, v, ck, cv = kv
-      return blocks.action_block(blk.action, xa, stream, (k, v), (ck, cv), cfg), None
+    def layer(blk, xa, xs):
+      k, v, ck, cv = xs
+      return blocks.action_block(blk.action, xa, stream, (k, v), (ck, cv), cfg)
 
-    x_a, _ = self._layer_loop(layer, x_a, (cache["k"], cache["v"], cache["ctx_k"], cache["ctx_v"]))
-    return self.action_head(x_a, e)
+    x_a, kv = self._layer_loop(layer, x_a, (*kv, cache["ctx_k"], cache["ctx_v"]))
+    return self.action_head(x_a, e), kv
 
 
 def wan_forward(model: WorldActionModel, latents_BThwC: jax.Array, sigma_BT: jax.Array,
