@@ -12,7 +12,9 @@ layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
 `action_attention_impl`), or an `xla_*` compiler option for that compile. Reports
 p50/p99 over `--calls` timed calls after warm-up, each blocked on, next to its floors: weight
 bytes over the measured copy bandwidth and FLOPs over the measured matmul rate. `--trace`
-profiles each variant and adds device busy time and the top kernels to its row.
+profiles each variant and adds device busy time, idle gaps, the top kernels and host events.
+Every program is run as `inference.Planner` runs it (weights as a flat list of arrays);
+`plan_ms` is prefill + loop as one program, what a control loop pays per chunk.
 """
 
 from __future__ import annotations

@@ -13,11 +13,14 @@ step() {  # step SECONDS command...
   echo "=== $*"; timeout "$need" "$@" 2>&1 | grep -v "^WARNING: All log messages" | tail -n 20
 }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
-# Variants are the script's arguments; by default the serving layout against the rolled
-# baseline (see RESULTS.md for what each row showed).
+# Variants are the script's arguments. By default, what session 5 could not run: the serving
+# layout (now with in-place K/V slots and the one-call plan) with XLA's default command
+# buffers, with CUDA graphs over the while loop too, with none, then the rolled baseline.
 if (( $# == 0 )); then
-  set -- "" "serve=1 instruction=1" "serve=1 instruction=1 loop_impl=xla" "serve=1" \
-    "serve=1 fuse=0 instruction=1" "serve=1 instruction=1 flow_unroll=1"
+  B="serve=1 instruction=1 loop_impl=xla"
+  CB="xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+  set -- "$B" "$B $CB xla_gpu_graph_min_graph_size=1" "$B xla_gpu_enable_command_buffer=" "" \
+    "$B $CB" "$B flow_unroll=1 $CB xla_gpu_graph_min_graph_size=1"
 fi
 step $(( ${BUDGET_S:-570} - 10 )) python -m experiments.bench_infer --calls 50 --trace /tmp/trace \
   --out "$OUT/infer.jsonl" --variants "$@"
