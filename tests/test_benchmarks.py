@@ -88,3 +88,11 @@ def test_idle_gaps_split_launch_latency_from_host_stalls():
   g = trace_summary.idle_gaps(spans, calls=2)
   assert g == {"short_ms": 0.009, "short_count": 1.5, "long_ms": 0.2, "long_count": 0.5,
                "largest_ms": 0.4}
+
+
+def test_dispatch_bench_shows_the_state_flatten_cost():
+  from experiments import bench_dispatch
+  r = bench_dispatch.main(bench_dispatch.Args(layers=4, steps=2, calls=5))
+  assert r["weight_buffers"] > 150 and r["plan_ms"] > 0 and r["wrappers_ms"] > 0
+  # Flattening an nnx.State per call is Python work a flat list of the same arrays skips.
+  assert r["noop_state_ms"] > 2 * r["noop_list_ms"]
