@@ -92,7 +92,7 @@ def summarize(path: str, calls: int = 1, top: int = 10, hlo_text: str | None = N
   host: dict[str, list[float]] = collections.defaultdict(list)
   for e in events:
     if e.get("ph") == "X" and e.get("pid") not in device_pids:
-      host[re.sub(r"([._]\d+)+$", "", e["name"])].append(e.get("dur", 0.0))
+      host[kernel_family(e["name"])].append(e.get("dur", 0.0))
   return {
       "device_events": len(kernels) // calls,
       "busy_ms": round(_union_us(spans) / calls / 1e3, 3),

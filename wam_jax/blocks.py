@@ -169,23 +169,20 @@ def video_block(block: DiTBlock, x_v, video: Stream, ctx_kv, layout: attention.L
   return block.finish(x_v, o, mod, ctx_kv[0], ctx_kv[1], video.ctx_len, cfg.attention_impl), (k, v)
 
 
-def action_block(block: DiTBlock, x_a, action: Stream, cache_kv, ctx_kv, cfg: ModelConfig):
+def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: ModelConfig):
   """The action expert alone against cached video K/V (one step of the action loop).
 
-  `cache_kv` holds the 4P prefix keys, or 4P + H_a slots whose tail this step overwrites
-  with its own K/V (in place inside the action loop, where a concatenation would rewrite
-  all 4P + H_a rows of every layer at every step). Returns (x_a, keys/values attended).
+  `slots_kv`: per-layer K/V of 4P cached prefix rows and H_a slots (`action_slots`), whose
+  tail this step overwrites with its own K/V: in place inside the Euler loop, where a
+  concatenation would rewrite all 4P + H_a rows of every layer at every step. Returns
+  (x_a, the written K/V).
   """
   mod = block.mod(action.e0)
   q, k, v = block.qkv(x_a, mod, action.cos, action.sin)
   n_prefix = 4 * cfg.tokens_per_frame
-  if cache_kv[0].shape[1] == n_prefix + x_a.shape[1]:
-    write = lambda slots, x: jax.lax.dynamic_update_slice_in_dim(slots, x.astype(slots.dtype),
-                                                                 n_prefix, axis=1)
-    keys, values = write(cache_kv[0], k), write(cache_kv[1], v)
-  else:
-    keys = jnp.concatenate([cache_kv[0].astype(k.dtype), k], 1)
-    values = jnp.concatenate([cache_kv[1].astype(v.dtype), v], 1)
+  write = lambda slots, x: jax.lax.dynamic_update_slice_in_dim(slots, x.astype(slots.dtype),
+                                                               n_prefix, axis=1)
+  keys, values = write(slots_kv[0], k), write(slots_kv[1], v)
   q_layout = ((attention.ACTION, x_a.shape[1]),)
   k_layout = attention.prefill_layout(cfg.tokens_per_frame) + q_layout
   impl = cfg.action_attention_impl or cfg.attention_impl

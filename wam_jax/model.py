@@ -303,7 +303,7 @@ class WorldActionModel(nnx.Module):
   def action_velocity(self, cache: Mapping[str, jax.Array], actions_BTA: jax.Array,
                       sigma_BT: jax.Array) -> jax.Array:
     """The action expert alone against the cache: velocity [B, H_a, 80]."""
-    return self.action_velocity_slots(cache, (cache["k"], cache["v"]), actions_BTA, sigma_BT)[0]
+    return self.action_velocity_slots(cache, self.action_slots(cache), actions_BTA, sigma_BT)[0]
 
   def action_slots(self, cache: Mapping[str, jax.Array]):
     """Per-layer self-attention K/V with H_a empty slots after the 4P cached prefix rows."""
@@ -313,9 +313,9 @@ class WorldActionModel(nnx.Module):
 
   def action_velocity_slots(self, cache: Mapping[str, jax.Array], kv, actions_BTA: jax.Array,
                             sigma_BT: jax.Array):
-    """`action_velocity` over given K/V; on `action_slots(cache)` each layer writes its action
-    K/V into the slots, and the written slots come back to carry into the next step, so an
-    Euler loop updates them in place. -> (velocity [B, H_a, 80], K/V)."""
+    """`action_velocity` over K/V slots (`action_slots(cache)`): each layer writes its action
+    K/V into them, and the written slots come back to carry into the next step, so an Euler
+    loop updates them in place. -> (velocity [B, H_a, 80], K/V slots)."""
     cfg = self.config
     e, e0 = self.action_time(sigma_BT)
     cos, sin = rope.tables(rope.action_positions(cfg), cfg.head_dim, cfg.rope_theta)
