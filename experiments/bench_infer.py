@@ -9,7 +9,8 @@ variant is compiled and timed against the same weights. A variant is space-separ
 `key=value`: `unroll` (layer-scan unroll), `flow_unroll`, `serve` (the `serving.prepare`
 layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
 `instruction` (prefill with the episode's cached instruction K/V), `loop_impl` (the config's
-`action_attention_impl`), or an `xla_*` compiler option for that compile. Reports
+`action_attention_impl`), `impl` / `kernel` (`attention_impl` / `attention_kernel`, e.g.
+`impl=xla kernel=dense` for the prefill), or an `xla_*` compiler option for that compile. Reports
 p50/p99 over `--calls` timed calls after warm-up, each blocked on, next to its floors: weight
 bytes over the measured copy bandwidth and FLOPs over the measured matmul rate. `--trace`
 profiles each variant and adds device busy time, idle gaps, the top kernels and host events.
@@ -55,7 +56,8 @@ def pct(xs, q):
   return round(1e3 * float(np.percentile(xs, q)), 2)
 
 
-VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "instruction", "loop_impl", "xla_*")
+VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "instruction", "loop_impl", "impl",
+                "kernel", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -73,6 +75,10 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       layout[key] = bool(int(value))
     elif key == "loop_impl":
       overrides["action_attention_impl"] = value
+    elif key == "impl":  # every attention call (the loop's too unless loop_impl is given)
+      overrides["attention_impl"] = value
+    elif key == "kernel":
+      overrides["attention_kernel"] = value
     else:
       raise ValueError(f"unknown variant key {key!r} in {text!r} ({', '.join(VARIANT_KEYS)})")
   return overrides, layout, options

@@ -49,6 +49,8 @@ def test_variant_parsing():
       {"serve": False, "fuse": True, "instruction": False}, {"xla_gpu_graph_min_graph_size": "1"})
   assert bench_infer.parse_variant("serve=1 fuse=0 instruction=1 loop_impl=xla")[:2] == (
       {"action_attention_impl": "xla"}, {"serve": True, "fuse": False, "instruction": True})
+  assert bench_infer.parse_variant("impl=xla kernel=dense")[0] == {
+      "attention_impl": "xla", "attention_kernel": "dense"}
   with pytest.raises(ValueError, match="unknown variant key"):
     bench_infer.parse_variant("unrol=3")
 
@@ -96,3 +98,50 @@ def test_dispatch_bench_shows_the_state_flatten_cost():
   assert r["weight_buffers"] > 150 and r["plan_ms"] > 0 and r["wrappers_ms"] > 0
   # Flattening an nnx.State per call is Python work a flat list of the same arrays skips.
   assert r["noop_state_ms"] > 2 * r["noop_list_ms"]
+
+
+def test_kernel_count_reads_launches_per_loop_body():
+  from experiments import kernel_count
+  hlo = """HloModule m
+
+%body.3 (p: (s32[], f32[32,64])) -> (s32[], f32[32,64]) {
+  %p = (s32[], f32[32,64]{1,0}) parameter(0)
+  %gte = f32[32,64]{1,0} get-tuple-element(%p), index=1
+  %gemm_fusion_dot.12 = f32[4,32,64]{2,1,0} fusion(%gte), kind=kCustom, calls=%c1
+  %loop_add_fusion.3 = f32[32,64]{1,0} fusion(%gemm_fusion_dot.12), kind=kLoop, calls=%c2
+  %cublas.1 = (bf16[32,9216]{1,0}, s8[4194304]{0}) custom-call(%gte), custom_call_target="__cublas$lt$matmul"
+  ROOT %t = (s32[], f32[32,64]{1,0}) tuple(%i, %loop_add_fusion.3)
+}
+
+ENTRY %main.9 (a: f32[32,64]) -> f32[32,64] {
+  %a = f32[32,64]{1,0} parameter(0)
+  %copy.1 = f32[32,64]{1,0} copy(%a)
+  %w = (s32[], f32[32,64]{1,0}) while(%init), condition=%cond.2, body=%body.3
+  ROOT %r = f32[32,64]{1,0} get-tuple-element(%w), index=1
+}
+"""
+  comps = kernel_count.computations(hlo)
+  assert set(comps) == {"body.3", "ENTRY"} and kernel_count.loop_bodies(comps) == ["body.3"]
+  assert kernel_count.launches(comps["body.3"]) == {
+      "gemm_fusion_dot f32[4,32,64]": 1, "loop_add_fusion f32[32,64]": 1,
+      "custom-call:__cublas$lt$matmul bf16[32,9216]": 1}
+  assert kernel_count.launches(comps["ENTRY"]) == {"copy f32[32,64]": 1}
+
+
+def test_deviceless_gpu_kernel_count_of_the_action_loop(tmp_path):
+  """XLA:GPU compiles the tiny serving programs for an H100 on this CPU; the action step
+  keeps one q/k-norm reduction per layer and stays within its kernel budget."""
+  pytest.importorskip("jax_plugins.xla_cuda12", reason="deviceless counts need jax-cuda12-plugin")
+  import json, os, subprocess, sys
+  out = tmp_path / "kc.jsonl"
+  env = dict(os.environ, JAX_PLATFORMS="cpu")
+  subprocess.run([sys.executable, "-m", "experiments.kernel_count", "--preset", "tiny",
+                  "--out", str(out)], check=True, env=env, timeout=600,
+                 cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  row = json.loads(out.read_text().splitlines()[-1])
+  layers = configs.get("tiny").num_layers
+  loop = row["loop"]
+  assert loop["loop0_kernels"] <= 25 * layers
+  reductions = sum(n for k, n in loop["loop0_families"].items() if k.startswith("input_reduce"))
+  assert reductions == layers
+  assert row["plan"]["loop0_kernels"] == loop["loop0_kernels"]

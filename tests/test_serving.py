@@ -12,6 +12,7 @@ from flax import nnx
 
 from checkpoints import export, params_io
 from conftest import randomize_heads, rel_err
+from experiments import kernel_count
 from wam_jax import inference, serving
 from wam_jax.batch import observation
 from wam_jax.model import WorldActionModel
@@ -100,9 +101,19 @@ def test_action_loop_writes_its_kv_slots_in_place(tiny_cfg, served, tiny_batch):
   loop = jax.jit(lambda p, c, r: inference.sample_fn(graphdef, p, c, r, None, 0, num_steps=4))
   text = loop.lower(params, cache, jax.random.key(0)).compile().as_text()
   rows = 4 * tiny_cfg.tokens_per_frame + tiny_cfg.action_horizon
-  ops = re.findall(rf"= \w+\[1,{rows},[\d,]+\]\S* ([\w-]+)\(", text)  # ops yielding K/V slots
-  assert ops.count("dynamic-update-slice") == ops.count("pad") == 2 * tiny_cfg.num_layers
-  assert "concatenate" not in ops and "copy" not in ops
+  comps = kernel_count.computations(text)
+
+  def slot_ops(name):  # (instruction, opcode) of each yielding a [1, rows, H, K] K or V buffer
+    found = [re.search(rf"%?([\w.-]+) = \w+\[1,{rows},[\d,]+\]\S* ([\w-]+)\(", l)
+             for l in comps[name]]
+    return [m.groups() for m in found if m and m.group(2) not in ("parameter", "get-tuple-element")]
+
+  (step,) = [ops for ops in map(slot_ops, kernel_count.loop_bodies(comps)) if ops]  # the Euler loop
+  # One in-place write of K and one of V per layer and step.
+  assert len(step) == 2 * tiny_cfg.num_layers
+  assert all(op == "dynamic-update-slice" or re.search("dynamic.update.slice", name)
+             for name, op in step), step
+  assert len(slot_ops("ENTRY")) == 2 * tiny_cfg.num_layers  # laid out once per call
 
 
 def test_instruction_cache_equals_a_full_prefill(tiny_model, served, tiny_batch):
@@ -161,3 +172,16 @@ def test_planner_plans_in_one_call_what_prefill_and_sample_give(tiny_model, tiny
   two = planner.sample(planner.prefill(obs, ins), jax.random.key(5), prefix, 3)
   assert rel_err(two, out) < 1e-6
   assert planner._plan._cache_size() == 1
+
+
+def test_qk_norm_pair_is_one_reduction_with_the_same_values():
+  from wam_jax import layers
+  norm_q, norm_k = (layers.RMSNorm(64, 1e-6, rngs=nnx.Rngs(i)) for i in (0, 1))
+  norm_q.scale[...] = jax.random.normal(jax.random.key(2), (64,))
+  q, k = (jax.random.normal(jax.random.key(i), (1, 8, 64), jnp.bfloat16) for i in (3, 4))
+  pair = layers.rms_norm_pair(q, k, norm_q, norm_k)
+  for got, want in zip(pair, (norm_q(q), norm_k(k))):
+    assert got.dtype == want.dtype
+    np.testing.assert_allclose(np.float32(got), np.float32(want), rtol=1e-2, atol=1e-2)
+  eqns = jax.make_jaxpr(lambda a, b: layers.rms_norm_pair(a, b, norm_q, norm_k))(q, k).eqns
+  assert [e.primitive.name for e in eqns].count("reduce_sum") == 1

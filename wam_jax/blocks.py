@@ -29,7 +29,7 @@ class Attention(nnx.Module):
   """q/k/v/o projections with full-width qk RMSNorm (Wan's `self_attn` / `cross_attn`).
 
   `fuse_qkv` / `fuse_kv` switch to the serving layout (one GEMM for projections that share
-  their input); the math is unchanged.
+  their input, and one reduction for the q and k norms of that GEMM); the math is unchanged.
   """
 
   def __init__(self, dim: int, inner: int, head_dim: int, eps: float, *, rngs: nnx.Rngs,
@@ -69,7 +69,8 @@ class Attention(nnx.Module):
     if self.qkv is None:
       return (self.query(x_BLD),) + self.key_value(x_BLD)
     q, k, v = self.qkv(x_BLD)
-    return self._heads(self.norm_q(q)), self._heads(self.norm_k(k)), self._heads(v)
+    q, k = layers.rms_norm_pair(q, k, self.norm_q, self.norm_k)
+    return self._heads(q), self._heads(k), self._heads(v)
 
   def out(self, o_BLHK: jax.Array) -> jax.Array:
     b, l = o_BLHK.shape[:2]

@@ -110,6 +110,15 @@ class RMSNorm(nnx.Module):
     return (x * self.scale[...]).astype(dtype)
 
 
+def rms_norm_pair(q: jax.Array, k: jax.Array, norm_q: RMSNorm, norm_k: RMSNorm):
+  """`norm_q(q), norm_k(k)` with one reduction over both: XLA gives each reduction its own
+  kernel, and q, k of one fused GEMM share rows (one kernel fewer per layer and step)."""
+  qk = jnp.stack([q, k], axis=-2).astype(jnp.float32)
+  inv = jax.lax.rsqrt(jnp.mean(jnp.square(qk), axis=-1) + jnp.array([norm_q.eps, norm_k.eps]))
+  return ((qk[..., 0, :] * inv[..., :1] * norm_q.scale[...]).astype(q.dtype),
+          (qk[..., 1, :] * inv[..., 1:] * norm_k.scale[...]).astype(k.dtype))
+
+
 def gelu_tanh(x: jax.Array) -> jax.Array:
   return jax.nn.gelu(x, approximate=True)
 
