@@ -13,7 +13,7 @@ from flax import nnx
 from checkpoints import export, params_io
 from conftest import randomize_heads, rel_err
 from experiments import kernel_count
-from wam_jax import inference, serving
+from wam_jax import inference, layers, serving
 from wam_jax.batch import observation
 from wam_jax.model import WorldActionModel
 
@@ -175,7 +175,6 @@ def test_planner_plans_in_one_call_what_prefill_and_sample_give(tiny_model, tiny
 
 
 def test_qk_norm_pair_is_one_reduction_with_the_same_values():
-  from wam_jax import layers
   norm_q, norm_k = (layers.RMSNorm(64, 1e-6, rngs=nnx.Rngs(i)) for i in (0, 1))
   norm_q.scale[...] = jax.random.normal(jax.random.key(2), (64,))
   q, k = (jax.random.normal(jax.random.key(i), (1, 8, 64), jnp.bfloat16) for i in (3, 4))
