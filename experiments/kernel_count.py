@@ -97,12 +97,13 @@ def count_program(compiled, top: int = 16) -> dict:
   """Kernels in the straight-line part and per iteration of each loop body."""
   comps = computations(compiled.as_text())
   bodies = loop_bodies(comps)
-  row = {"entry_kernels": sum(launches(comps["ENTRY"]).values())}
+  entry = launches(comps["ENTRY"])
+  row = {"entry_kernels": sum(entry.values())}
   for i, body in enumerate(bodies):
     found = launches(comps[body])
     row[f"loop{i}_kernels"] = sum(found.values())
     row[f"loop{i}_families"] = dict(found.most_common(top))
-  row["entry_families"] = dict(launches(comps["ENTRY"]).most_common(top))
+  row["entry_families"] = dict(entry.most_common(top))
   return row
 
 

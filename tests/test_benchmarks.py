@@ -1,6 +1,10 @@
 """The GPU benchmark scripts run end to end (tiny preset, CPU) and report sane numbers."""
 
+import json
 import math
+import os
+import subprocess
+import sys
 
 import pytest
 
@@ -132,7 +136,6 @@ def test_deviceless_gpu_kernel_count_of_the_action_loop(tmp_path):
   """XLA:GPU compiles the tiny serving programs for an H100 on this CPU; the action step
   keeps one q/k-norm reduction per layer and stays within its kernel budget."""
   pytest.importorskip("jax_plugins.xla_cuda12", reason="deviceless counts need jax-cuda12-plugin")
-  import json, os, subprocess, sys
   out = tmp_path / "kc.jsonl"
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   subprocess.run([sys.executable, "-m", "experiments.kernel_count", "--preset", "tiny",

@@ -84,7 +84,6 @@ class Planner:
       model = serving.prepare(model)
     graphdef, params = nnx.split(model)
     self.leaves, treedef = jax.tree.flatten(params)
-    self.config, self.num_steps = model.config, num_steps
     merged = lambda leaves: jax.tree.unflatten(treedef, leaves)
     jit = functools.partial(jax.jit, compiler_options=compiler_options)
     self._instruction = jit(lambda w, t5: instruction_fn(graphdef, merged(w), t5))

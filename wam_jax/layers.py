@@ -104,19 +104,22 @@ class RMSNorm(nnx.Module):
     self.eps = eps
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    dtype = x.dtype
-    x = x.astype(jnp.float32)
-    x = x * jax.lax.rsqrt(jnp.mean(jnp.square(x), axis=-1, keepdims=True) + self.eps)
-    return (x * self.scale[...]).astype(dtype)
+    return rms_norm(x, self.scale[...], self.eps)
+
+
+def rms_norm(x: jax.Array, scale: jax.Array, eps) -> jax.Array:
+  """RMSNorm over the last axis in fp32, back in x's dtype; `scale`, `eps` broadcast."""
+  x32 = x.astype(jnp.float32)
+  x32 = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) + eps)
+  return (x32 * scale).astype(x.dtype)
 
 
 def rms_norm_pair(q: jax.Array, k: jax.Array, norm_q: RMSNorm, norm_k: RMSNorm):
   """`norm_q(q), norm_k(k)` with one reduction over both: XLA gives each reduction its own
   kernel, and q, k of one fused GEMM share rows (one kernel fewer per layer and step)."""
-  qk = jnp.stack([q, k], axis=-2).astype(jnp.float32)
-  inv = jax.lax.rsqrt(jnp.mean(jnp.square(qk), axis=-1) + jnp.array([norm_q.eps, norm_k.eps]))
-  return ((qk[..., 0, :] * inv[..., :1] * norm_q.scale[...]).astype(q.dtype),
-          (qk[..., 1, :] * inv[..., 1:] * norm_k.scale[...]).astype(k.dtype))
+  scale = jnp.stack([norm_q.scale[...], norm_k.scale[...]])
+  qk = rms_norm(jnp.stack([q, k], axis=-2), scale, jnp.array([[norm_q.eps], [norm_k.eps]]))
+  return qk[..., 0, :], qk[..., 1, :]
 
 
 def gelu_tanh(x: jax.Array) -> jax.Array:
