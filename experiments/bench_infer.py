@@ -9,7 +9,7 @@ variant is compiled and timed against the same weights. A variant is space-separ
 `key=value`: `unroll` (layer-scan unroll), `flow_unroll`, `serve` (the `serving.prepare`
 layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
 `instruction` (prefill with the episode's cached instruction K/V), `loop_impl` (the config's
-`action_attention_impl`), `impl` / `kernel` (`attention_impl` / `attention_kernel`, e.g.
+`action_attention_impl`: `xla`, `cudnn` or `pallas`), `impl` / `kernel` (`attention_impl` / `attention_kernel`, e.g.
 `impl=xla kernel=dense` for the prefill), or an `xla_*` compiler option for that compile. Reports
 p50/p99 over `--calls` timed calls after warm-up, each blocked on, next to its floors: weight
 bytes over the measured copy bandwidth and FLOPs over the measured matmul rate. `--trace`

@@ -17,17 +17,19 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
 python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
 # Variants are the script's arguments. By default, in order of what they can decide:
-# the serving layout (in-place K/V slots, joint q/k-norm reduction, one-call plan); with CUDA
+# the serving layout (in-place K/V slots, joint q/k-norm reduction, one-call plan); the action
+# loop's attention as one Pallas kernel each, no K/V slots (522 kernels a step, not 732); with CUDA
 # graphs over the while loop (the loop is launch-bound: 763 kernels a step, 1.6 us idle after
 # each); with XLA attention in the prefill too (236 cuDNN/cuBLAS custom calls left 6.7 ms
 # idle in a 16 ms prefill); with cuBLAS instead of Triton split-K GEMMs; the rolled
-# baseline; no command buffers at all; one dense-mask cuDNN call per prefill layer, not 3.
+# baseline; no command buffers at all.
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   CB="xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
   CB1="$CB xla_gpu_graph_min_graph_size=1"
-  set -- "$B" "$B $CB1" "$B $CB1 impl=xla kernel=dense" "$B xla_gpu_enable_triton_gemm=false" \
-    "" "$B xla_gpu_enable_command_buffer=" "$B $CB1 kernel=dense"
+  P="serve=1 instruction=1 loop_impl=pallas"
+  set -- "$B" "$P" "$P $CB1" "$B $CB1" "$P $CB1 impl=xla kernel=dense" \
+    "$P xla_gpu_enable_triton_gemm=false" "" "$P xla_gpu_enable_command_buffer="
 fi
 step $(( deadline - $(date +%s) - ${DISPATCH:-1} * 90 - 5 )) python -m experiments.bench_infer \
   --calls ${CALLS:-50} --trace /tmp/trace --out "$OUT/infer.jsonl" --variants "$@"

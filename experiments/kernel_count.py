@@ -93,7 +93,7 @@ def loop_bodies(comps: dict[str, list[str]]) -> list[str]:
           for ls in comps.values() for l in ls if " while(" in l]
 
 
-def count_program(compiled, top: int = 16) -> dict:
+def count_program(compiled, top: int = 40) -> dict:
   """Kernels in the straight-line part and per iteration of each loop body."""
   comps = computations(compiled.as_text())
   bodies = loop_bodies(comps)

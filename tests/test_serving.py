@@ -64,7 +64,7 @@ def test_bf16_serving_layout_stays_within_bf16_tolerance(tiny_cfg, tiny_batch):
   served = serving.prepare(model)
   linear = served.blocks[0].video.self_attn.qkv
   assert linear.kernel[...].dtype == jnp.bfloat16  # matmul weights in the compute dtype
-  assert served.blocks[0].video.self_attn.norm_q.scale[...].dtype == jnp.float32  # norms fp32
+  assert served.blocks[0].video.self_attn.norm_qk.scale[...].dtype == jnp.float32  # norms fp32
   assert served.blocks[0].video.modulation[...].dtype == jnp.float32
   obs = observation(tiny_batch)
   fp32 = WorldActionModel(tiny_cfg, rngs=nnx.Rngs(0))
@@ -177,10 +177,12 @@ def test_planner_plans_in_one_call_what_prefill_and_sample_give(tiny_model, tiny
 def test_qk_norm_pair_is_one_reduction_with_the_same_values():
   norm_q, norm_k = (layers.RMSNorm(64, 1e-6, rngs=nnx.Rngs(i)) for i in (0, 1))
   norm_q.scale[...] = jax.random.normal(jax.random.key(2), (64,))
+  pair = layers.RMSNormPair(norm_q, norm_k)
   q, k = (jax.random.normal(jax.random.key(i), (1, 8, 64), jnp.bfloat16) for i in (3, 4))
-  pair = layers.rms_norm_pair(q, k, norm_q, norm_k)
-  for got, want in zip(pair, (norm_q(q), norm_k(k))):
+  qk = pair(jnp.stack([q, k], -2))
+  for got, want in zip((qk[..., 0, :], qk[..., 1, :]), (norm_q(q), norm_k(k))):
     assert got.dtype == want.dtype
     np.testing.assert_allclose(np.float32(got), np.float32(want), rtol=1e-2, atol=1e-2)
-  eqns = jax.make_jaxpr(lambda a, b: layers.rms_norm_pair(a, b, norm_q, norm_k))(q, k).eqns
+  eqns = jax.make_jaxpr(pair)(jnp.stack([q, k], -2)).eqns
   assert [e.primitive.name for e in eqns].count("reduce_sum") == 1
+  assert "concatenate" not in [e.primitive.name for e in eqns]  # scales stacked once, not per call

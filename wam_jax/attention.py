@@ -22,6 +22,8 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
+from wam_jax import decode_attention
+
 ANCHOR, RECENT, CURRENT, DELTA, FUTURE, ACTION = "A", "R", "C", "Delta", "F", "Act"
 OBSERVED = (ANCHOR, RECENT, CURRENT)
 
@@ -92,24 +94,40 @@ def group_plan(q_layout: Layout, k_layout: Layout):
 _FALLBACKS: set = set()
 
 
+def _fallback(q_BLHK, k_BSHK, mask, why) -> str:
+  key = (q_BLHK.shape, k_BSHK.shape, mask is not None, why)
+  if key not in _FALLBACKS:
+    _FALLBACKS.add(key)
+    logging.warning("attention q %s k %s: %s; using XLA", q_BLHK.shape, k_BSHK.shape, why)
+  return "xla"
+
+
+def _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B=None, extra_kv=None):
+  """The Triton kernel where the program runs on CUDA; interpreted elsewhere (CPU tests)."""
+  run = lambda interpret: decode_attention.attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B,
+                                                  extra_kv, interpret=interpret)
+  return jax.lax.platform_dependent(cuda=lambda: run(False), default=lambda: run(True))
+
+
 def sdpa(q_BLHK, k_BSHK, v_BSHK, mask=None, implementation: str | None = None,
          kv_lengths_B=None):
-  """`jax.nn.dot_product_attention`; "cudnn" falls back to XLA for shapes cuDNN rejects.
+  """`jax.nn.dot_product_attention`, or the Pallas decode kernel for "pallas" (inference).
 
-  The rejection happens at trace time (e.g. odd sequence lengths), so the fallback costs
-  nothing at run time; each rejected shape is reported once.
+  "cudnn" and "pallas" fall back to XLA for shapes they reject. The rejection happens at
+  trace time (odd sequence lengths for cuDNN, a mask or non-power-of-two tiles for Pallas),
+  so the fallback costs nothing at run time; each rejected shape is reported once.
   """
   kwargs = dict(mask=mask, key_value_seq_lengths=kv_lengths_B)
+  if implementation == "pallas":
+    why = "a dense mask" if mask is not None else decode_attention.supports(q_BLHK, k_BSHK)
+    if why is None:
+      return _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B)
+    implementation = _fallback(q_BLHK, k_BSHK, mask, f"Pallas: {why}")
   if implementation == "cudnn":
     try:
       return jax.nn.dot_product_attention(q_BLHK, k_BSHK, v_BSHK, implementation="cudnn", **kwargs)
     except (ValueError, NotImplementedError, RuntimeError) as err:
-      key = (q_BLHK.shape, k_BSHK.shape, mask is not None, type(err).__name__)
-      if key not in _FALLBACKS:
-        _FALLBACKS.add(key)
-        logging.warning("cuDNN attention rejected q %s k %s (%s); using XLA", q_BLHK.shape,
-                        k_BSHK.shape, err)
-      implementation = "xla"
+      implementation = _fallback(q_BLHK, k_BSHK, mask, f"cuDNN rejected it ({err})")
   return jax.nn.dot_product_attention(q_BLHK, k_BSHK, v_BSHK, implementation=implementation,
                                       **kwargs)
 
@@ -135,6 +153,23 @@ def directed_attention(q_BLHK: jax.Array, k_BSHK: jax.Array, v_BSHK: jax.Array,
                implementation=implementation)
           for (q0, q1), runs in group_plan(q_layout, k_layout)]
   return outs[0] if len(outs) == 1 else jnp.concatenate(outs, axis=1)
+
+
+def cached_attention(q_BLHK, prefix_kv, own_kv, implementation: str | None = None):
+  """Queries that may attend to every cached prefix key and to their own keys (the action
+  rows of the action loop: ALLOWED[ACTION] covers the whole prefill layout). "pallas" reads
+  both key sets where they lie — q and the own K/V may be `decode_attention.plane`s of the
+  arrays that computed them; anything else attends to their concatenation."""
+  if implementation == "pallas":
+    why = decode_attention.supports(q_BLHK, prefix_kv[0], own_kv[0])
+    if why is None:
+      return _pallas(q_BLHK, *prefix_kv, extra_kv=own_kv)
+  q_BLHK, k_own, v_own = map(decode_attention.unplane, (q_BLHK, *own_kv))
+  if implementation == "pallas":
+    implementation = _fallback(q_BLHK, prefix_kv[0], None, f"Pallas: {why}")
+  cat = lambda a, b: jnp.concatenate([a, b.astype(a.dtype)], axis=1)
+  return sdpa(q_BLHK, cat(prefix_kv[0], k_own), cat(prefix_kv[1], v_own),
+              implementation=implementation)
 
 
 def cross_attention(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B, implementation: str | None = None):

@@ -42,12 +42,14 @@ class Attention(nnx.Module):
     self.norm_q = layers.RMSNorm(inner, eps, rngs=rngs, name=axes.HEADS)
     self.norm_k = layers.RMSNorm(inner, eps, rngs=rngs, name=axes.HEADS)
     self.qkv: layers.FusedLinear | None = nnx.data(None)  # set by fuse_qkv
+    self.norm_qk: layers.RMSNormPair | None = nnx.data(None)  # set by fuse_qkv
     self.kv: layers.FusedLinear | None = nnx.data(None)  # set by fuse_kv
     self.head_dim = head_dim
 
   def fuse_qkv(self):
     """Self-attention: q, k and v of the same tokens as one GEMM."""
     self.qkv, self.q, self.k, self.v = layers.FusedLinear([self.q, self.k, self.v]), None, None, None
+    self.norm_qk, self.norm_q, self.norm_k = layers.RMSNormPair(self.norm_q, self.norm_k), None, None
 
   def fuse_kv(self):
     """Cross-attention: k and v of the context as one GEMM (q reads other tokens)."""
@@ -64,13 +66,27 @@ class Attention(nnx.Module):
     k, v = self.kv(x_BLD) if self.kv is not None else (self.k(x_BLD), self.v(x_BLD))
     return self._heads(self.norm_k(k)), self._heads(v)
 
-  def query_key_value(self, x_BLD: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Self-attention q, k, v [B, L, H, K], q and k normed."""
+  def query_key_value(self, x_BLD: jax.Array, joint: bool = False):
+    """Self-attention q, k, v [B, L, H, K], q and k normed.
+
+    `joint`: (qk [B, L, 2, H, K], (v_src [B, L, G, H, K], g)) — q and k as one array, and v
+    as plane g of a G-plane array (the fused GEMM's own output: no copy of its v columns),
+    for a kernel that reads its operands where they lie.
+    """
+    b, l, _ = x_BLD.shape
     if self.qkv is None:
-      return (self.query(x_BLD),) + self.key_value(x_BLD)
-    q, k, v = self.qkv(x_BLD)
-    q, k = layers.rms_norm_pair(q, k, self.norm_q, self.norm_k)
-    return self._heads(q), self._heads(k), self._heads(v)
+      q, k, v = self.q(x_BLD), self.k(x_BLD), self.v(x_BLD)
+      if not joint:
+        return self._heads(self.norm_q(q)), self._heads(self.norm_k(k)), self._heads(v)
+      qk = jnp.stack([self.norm_q(q), self.norm_k(k)], axis=2)
+      return qk.reshape(b, l, 2, -1, self.head_dim), (v.reshape(b, l, 1, -1, self.head_dim), 0)
+    y = self.qkv.project(x_BLD)
+    inner = self.qkv.sizes[0]
+    qk = self.norm_qk(y[..., :2 * inner].reshape(b, l, 2, inner))
+    if joint:
+      return (qk.reshape(b, l, 2, -1, self.head_dim),
+              (y.reshape(b, l, 3, -1, self.head_dim), 2))
+    return self._heads(qk[:, :, 0]), self._heads(qk[:, :, 1]), self._heads(y[..., 2 * inner:])
 
   def out(self, o_BLHK: jax.Array) -> jax.Array:
     b, l = o_BLHK.shape[:2]
@@ -101,9 +117,14 @@ class DiTBlock(nnx.Module):
     table = self.modulation[...][None, None] + e0_BS6D.astype(jnp.float32)
     return tuple(table[:, :, i] for i in range(6))
 
-  def qkv(self, x_BLD, mod, cos, sin):
-    """Self-attention q, k, v [B, L, H, K]; q and k normed then rotated."""
-    q, k, v = self.self_attn.query_key_value(layers.adaln(x_BLD, mod[0], mod[1], self.eps))
+  def qkv(self, x_BLD, mod, cos, sin, joint: bool = False):
+    """Self-attention q, k, v [B, L, H, K]; q and k normed then rotated (`joint`: as
+    `Attention.query_key_value`'s (qk, v source))."""
+    h = layers.adaln(x_BLD, mod[0], mod[1], self.eps)
+    if joint:
+      qk, v_src = self.self_attn.query_key_value(h, joint=True)
+      return rope.apply(qk, cos, sin), v_src
+    q, k, v = self.self_attn.query_key_value(h)
     return rope.apply(q, cos, sin), rope.apply(k, cos, sin), v
 
   def context_kv(self, ctx_BCD: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -173,21 +194,29 @@ def video_block(block: DiTBlock, x_v, video: Stream, ctx_kv, layout: attention.L
 def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: ModelConfig):
   """The action expert alone against cached video K/V (one step of the action loop).
 
-  `slots_kv`: per-layer K/V of 4P cached prefix rows and H_a slots (`action_slots`), whose
-  tail this step overwrites with its own K/V: in place inside the Euler loop, where a
-  concatenation would rewrite all 4P + H_a rows of every layer at every step. Returns
-  (x_a, the written K/V).
+  `slots_kv`: per-layer K/V of the 4P cached prefix rows, followed — where the loop carries
+  slots (`cfg.action_kv_slots`, XLA or cuDNN attention) — by H_a slots whose tail this step
+  overwrites with its own K/V: in place inside the Euler loop, where a concatenation would
+  rewrite all 4P + H_a rows of every layer at every step. The Pallas kernel instead reads
+  the prefix and the step's own K/V where they lie. Returns (x_a, the carried K/V).
   """
   mod = block.mod(action.e0)
-  q, k, v = block.qkv(x_a, mod, action.cos, action.sin)
   n_prefix = 4 * cfg.tokens_per_frame
-  write = lambda slots, x: jax.lax.dynamic_update_slice_in_dim(slots, x.astype(slots.dtype),
-                                                               n_prefix, axis=1)
-  keys, values = write(slots_kv[0], k), write(slots_kv[1], v)
   q_layout = ((attention.ACTION, x_a.shape[1]),)
   k_layout = attention.prefill_layout(cfg.tokens_per_frame) + q_layout
   impl = cfg.action_attention_impl or cfg.attention_impl
-  o = attention.directed_attention(q, keys.astype(q.dtype), values.astype(q.dtype), q_layout,
-                                   k_layout, cfg.attention_kernel, impl)
+  if cfg.action_kv_slots:
+    q, k, v = block.qkv(x_a, mod, action.cos, action.sin)
+    write = lambda slots, x: jax.lax.dynamic_update_slice_in_dim(slots, x.astype(slots.dtype),
+                                                                 n_prefix, axis=1)
+    slots_kv = write(slots_kv[0], k), write(slots_kv[1], v)
+    o = attention.directed_attention(q, slots_kv[0].astype(q.dtype), slots_kv[1].astype(q.dtype),
+                                     q_layout, k_layout, cfg.attention_kernel, impl)
+  else:  # the directed mask lets the action rows see every key: one unmasked call
+    assert attention.group_plan(q_layout, k_layout) == (((0, x_a.shape[1]),
+                                                         ((0, attention.length(k_layout)),)),)
+    qk, v_src = block.qkv(x_a, mod, action.cos, action.sin, joint=True)
+    prefix = tuple(x.astype(qk.dtype) for x in slots_kv)
+    o = attention.cached_attention((qk, 0), prefix, ((qk, 1), v_src), impl)
   x_a = block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl)
-  return x_a, (keys, values)
+  return x_a, slots_kv

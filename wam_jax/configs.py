@@ -70,7 +70,8 @@ class ModelConfig:
   attention_impl: str | None = None  # None (XLA picks), "xla" or "cudnn"
   # The action loop's attention (32 queries against 4P + 32 keys, and the action context):
   # decode-shaped, where cuDNN's flash tiles of 64-128 queries are mostly idle (H100: XLA's
-  # attention made 10 steps 2.7 ms faster). None: the same as `attention_impl`.
+  # attention made 10 steps 2.7 ms faster). "pallas": one kernel per attention
+  # (`wam_jax.decode_attention`), no K/V slots. None: the same as `attention_impl`.
   action_attention_impl: str | None = None
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
@@ -87,6 +88,12 @@ class ModelConfig:
     if self.latent_height % self.patch or self.latent_width % self.patch:
       raise ValueError(f"{self.name}: latent grid {self.latent_height}x{self.latent_width} "
                        f"is not divisible by patch {self.patch}")
+    if self.attention_impl not in (None, "xla", "cudnn"):
+      raise ValueError(f"{self.name}: attention_impl={self.attention_impl!r} (None, 'xla', "
+                       "'cudnn'; the Pallas kernel has no backward: action_attention_impl)")
+    if self.action_attention_impl not in (None, "xla", "cudnn", "pallas"):
+      raise ValueError(f"{self.name}: action_attention_impl={self.action_attention_impl!r} "
+                       "(None, 'xla', 'cudnn' or 'pallas')")
     for field in ("align_source_block", "align_target_block", "student_block"):
       if not 1 <= getattr(self, field) <= self.num_layers:
         raise ValueError(f"{self.name}: {field}={getattr(self, field)} outside 1..{self.num_layers}")
@@ -122,6 +129,12 @@ class ModelConfig:
   def num_video_frames(self) -> int:
     """A, R, C, Delta and the future slices, each one latent frame of tokens."""
     return 4 + self.num_future
+
+  @property
+  def action_kv_slots(self) -> bool:
+    """Whether the action loop writes each step's K/V into slots after the cached prefix
+    (XLA/cuDNN attention over one key buffer) or the Pallas kernel reads both in place."""
+    return (self.action_attention_impl or self.attention_impl) != "pallas"
 
   @property
   def video_ctx_len(self) -> int:

@@ -68,10 +68,15 @@ class FusedLinear(nnx.Module):
     self.sizes = tuple(p.kernel.shape[-1] for p in parts)
     self.dtype = parts[0].dtype
 
-  def __call__(self, x: jax.Array) -> tuple[jax.Array, ...]:
+  def project(self, x: jax.Array) -> jax.Array:
+    """The joint output [..., sum(sizes)], unsplit."""
     y = jnp.dot(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
     if self.bias is not None:
       y = y + self.bias[...].astype(self.dtype)
+    return y
+
+  def __call__(self, x: jax.Array) -> tuple[jax.Array, ...]:
+    y = self.project(x)
     edges = [sum(self.sizes[:i]) for i in range(len(self.sizes) + 1)]
     return tuple(y[..., a:b] for a, b in zip(edges[:-1], edges[1:]))
 
@@ -114,12 +119,21 @@ def rms_norm(x: jax.Array, scale: jax.Array, eps) -> jax.Array:
   return (x32 * scale).astype(x.dtype)
 
 
-def rms_norm_pair(q: jax.Array, k: jax.Array, norm_q: RMSNorm, norm_k: RMSNorm):
-  """`norm_q(q), norm_k(k)` with one reduction over both: XLA gives each reduction its own
-  kernel, and q, k of one fused GEMM share rows (one kernel fewer per layer and step)."""
-  scale = jnp.stack([norm_q.scale[...], norm_k.scale[...]])
-  qk = rms_norm(jnp.stack([q, k], axis=-2), scale, jnp.array([[norm_q.eps], [norm_k.eps]]))
-  return qk[..., 0, :], qk[..., 1, :]
+class RMSNormPair(nnx.Module):
+  """Two RMSNorms of q|k columns of one fused GEMM, as one reduction over [..., 2, I] (a
+  reshape of those columns): XLA gives each norm its own kernel. The scales are stacked
+  once here — stacked per call, the stack is a kernel of its own in every loop step."""
+
+  def __init__(self, norm_q: RMSNorm, norm_k: RMSNorm):
+    # Axis -2, so a leading layer axis of stacked blocks stays first (serving.prepare).
+    scale = jnp.stack([norm_q.scale[...], norm_k.scale[...]], axis=-2)
+    logical = norm_q.scale.get_metadata().get("logical")
+    meta = {} if logical is None else {"logical": (*logical[:-1], None, logical[-1])}
+    self.scale = nnx.Param(scale, **meta)
+    self.eps = ((norm_q.eps,), (norm_k.eps,))
+
+  def __call__(self, qk: jax.Array) -> jax.Array:
+    return rms_norm(qk, self.scale[...], jnp.array(self.eps))
 
 
 def gelu_tanh(x: jax.Array) -> jax.Array:

@@ -306,9 +306,10 @@ class WorldActionModel(nnx.Module):
     return self.action_velocity_slots(cache, self.action_slots(cache), actions_BTA, sigma_BT)[0]
 
   def action_slots(self, cache: Mapping[str, jax.Array]):
-    """Per-layer self-attention K/V with H_a empty slots after the 4P cached prefix rows."""
-    pad = lambda x: jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [(0, self.config.action_horizon),
-                                                           (0, 0), (0, 0)])
+    """Per-layer self-attention K/V with H_a empty slots after the 4P cached prefix rows
+    (`blocks.action_block`); the prefix alone where the loop carries no slots."""
+    slots = self.config.action_horizon if self.config.action_kv_slots else 0
+    pad = lambda x: jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [(0, slots), (0, 0), (0, 0)])
     return jax.tree.map(pad, (cache["k"], cache["v"]))
 
   def action_velocity_slots(self, cache: Mapping[str, jax.Array], kv, actions_BTA: jax.Array,

@@ -1,0 +1,100 @@
+"""The Pallas decode-attention kernel (interpreted on CPU) against XLA's attention."""
+
+import dataclasses
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+import pytest
+from flax import nnx
+
+from conftest import randomize_heads
+from wam_jax import attention, configs, decode_attention, inference
+from wam_jax.batch import example_batch, observation
+from wam_jax.model import WorldActionModel
+
+
+def _qkv(b=2, l=32, h=3, s=96, d=128, dtype=jnp.float32, seed=0):
+  kq, kk, kv = jax.random.split(jax.random.key(seed), 3)
+  return (jax.random.normal(kq, (b, l, h, d), dtype), jax.random.normal(kk, (b, s, h, d), dtype),
+          jax.random.normal(kv, (b, s, h, d), dtype))
+
+
+@pytest.mark.parametrize("k_splits", [1, 3])
+@pytest.mark.parametrize("lengths", [None, (50, 96)])
+def test_kernel_equals_xla_attention(k_splits, lengths):
+  q, k, v = _qkv()
+  n = None if lengths is None else jnp.array(lengths)
+  ref = jax.nn.dot_product_attention(q, k, v, key_value_seq_lengths=n)
+  out = decode_attention.attend(q, k, v, n, k_splits=k_splits, interpret=True)
+  np.testing.assert_allclose(out, ref, rtol=2e-5, atol=2e-5)
+  if n is not None:  # the lengths matter: keys past them are not read
+    v2 = v.at[0, 50:].set(1e3)
+    np.testing.assert_allclose(decode_attention.attend(q, k, v2, n, k_splits=k_splits,
+                                                       interpret=True), out, atol=1e-6)
+
+
+def test_bf16_kernel_stays_within_bf16_tolerance():
+  q, k, v = _qkv(b=1, l=32, h=4, s=416, dtype=jnp.bfloat16)
+  f32 = lambda x: x.astype(jnp.float32)
+  ref = jax.nn.dot_product_attention(f32(q), f32(k), f32(v))
+  out = f32(decode_attention.attend(q, k, v, interpret=True))
+  assert float(jnp.linalg.norm(out - ref) / jnp.linalg.norm(ref)) < 1e-2
+
+
+def test_unsupported_shapes_are_named_and_fall_back_to_xla():
+  q, k, v = _qkv(l=24)
+  q32 = _qkv()[0]
+  assert "queries 24" in decode_attention.supports(q, k)
+  assert "not a multiple of 16" in decode_attention.supports(*_qkv(s=40)[:2])
+  assert "more than one key set" in decode_attention.supports(q32, k, k, k_splits=2)
+  assert "grouped heads" in decode_attention.supports(q32, k[:, :, :1])
+  with pytest.raises(ValueError, match="queries 24"):
+    decode_attention.attend(q, k, v, interpret=True)
+  np.testing.assert_array_equal(attention.sdpa(q, k, v, implementation="pallas"),
+                                attention.sdpa(q, k, v, implementation="xla"))
+  assert any("Pallas: queries 24" in key[-1] for key in attention._FALLBACKS)
+
+
+def test_action_loop_with_pallas_attention_equals_xla():
+  """The whole served action loop (self-attention over 4P + H_a = 64 slots, cross-attention
+  over the padded action context) with the kernel in place of XLA's attention."""
+  base = configs.get("tiny", canvas_width=128)  # 8 tokens per frame: 4P + 32 = 64 keys
+  assert 4 * base.tokens_per_frame + base.action_horizon == 64
+  model = WorldActionModel(dataclasses.replace(base, action_attention_impl="xla"),
+                           rngs=nnx.Rngs(0))
+  randomize_heads(model)
+  obs = observation(example_batch(base, 2, seed=1))
+  actions = {}
+  for impl in ("xla", "pallas"):
+    model.config = dataclasses.replace(base, action_attention_impl=impl)
+    attention._FALLBACKS.clear()
+    planner = inference.Planner(model, 4)
+    actions[impl] = planner.plan(obs, jax.random.key(2))
+    assert not attention._FALLBACKS, attention._FALLBACKS  # every loop call took the kernel
+  assert float(jnp.abs(actions["xla"]).max()) > 0.5
+  np.testing.assert_allclose(actions["pallas"], actions["xla"], rtol=1e-4, atol=1e-4)
+
+
+def test_pallas_action_loop_carries_no_kv_slots():
+  """With the kernel, the loop neither pads the cache into 4P + H_a slot buffers nor writes
+  its K/V into them: no array of that many key rows exists in the compiled program (outside
+  the kernel's CPU interpretation); the XLA path, same shapes, has them."""
+  base = configs.get("tiny", canvas_width=128)
+  rows = 4 * base.tokens_per_frame + base.action_horizon
+  obs = observation(example_batch(base, 1, seed=0))
+
+  def slot_ops(impl):
+    cfg = dataclasses.replace(base, action_attention_impl=impl)
+    planner = inference.Planner(WorldActionModel(cfg, rngs=nnx.Rngs(0)), 2)
+    cache = planner.prefill(obs)
+    text = planner._sample.lower(planner.leaves, cache, jax.random.key(0), None,
+                                 jnp.int32(0)).compile().as_text()
+    ours = [l for l in text.splitlines() if "decode_attention" not in l]
+    return cache, [l for l in ours if f"[1,{rows},{base.num_heads},{base.head_dim}]" in l
+                   or "dynamic-update-slice(" in l]
+
+  cache, found = slot_ops("pallas")
+  assert cache["k"][0].shape[1] == 4 * base.tokens_per_frame  # the prefix alone
+  assert not found, found
+  assert base.action_kv_slots and slot_ops("xla")[1]

@@ -1,0 +1,166 @@
+"""Decode-shaped attention as one Pallas (Triton) kernel: the action loop's 32 queries.
+
+XLA runs a small attention as 3-4 kernels (Q.K^T GEMM, softmax, P.V GEMM, and a split-K
+reduction when the context is long). In the action loop each is a few microseconds of work
+with a launch gap after it (H100, session 5: ~1.6 us idle per kernel, 7 attention kernels of
+24 per layer and step). Here each (batch, head) program keeps its [L, K] query tile on chip
+and streams the keys in blocks with an online softmax (flash attention's recurrence), so a
+self- or cross-attention is one launch. 32 queries fill the tensor-core tiles (M >= 16) that
+a single decode query would leave idle; parallelism is batch x heads (24 self, 8 cross) and,
+when `k_splits` > 1, key splits merged by one XLA fusion.
+
+The keys may come as two sets read where they lie — the cached prefix and the step's own
+rows — so the action loop writes no K/V into a joint buffer (2 kernels per layer and step).
+Inference only (no backward). Letters: B batch, L queries, S keys, H heads, K head dim,
+J key splits.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
+
+_NEG = -0.7 * float(jnp.finfo(jnp.float32).max)  # masked logit: exp underflows to 0, no inf-inf
+
+
+def key_block(num_keys: int) -> int | None:
+  """Keys per step of the online softmax: the largest tile of 64, 32 or 16 dividing them."""
+  return next((b for b in (64, 32, 16) if num_keys % b == 0), None)
+
+
+def plane(x) -> tuple[jax.Array, int]:
+  """An operand as (array [B, S, G, H, K], g): plane g of a G-plane array is read in place
+  (q and k of one rope output, v of the fused q|k|v GEMM's); a plain [B, S, H, K] is G = 1."""
+  if isinstance(x, tuple):
+    src, g = x
+    if src.ndim != 5 or not 0 <= g < src.shape[2]:
+      raise ValueError(f"decode attention: plane {g} of an array of shape {src.shape}")
+    return src, g
+  return x[:, :, None], 0
+
+
+def unplane(x) -> jax.Array:
+  """An operand as a plain [B, S, H, K] array (for XLA's attention)."""
+  src, g = plane(x)
+  return src[:, :, g]
+
+
+def _shape(x) -> tuple[int, ...]:
+  src, _ = plane(x)
+  return src.shape[:2] + src.shape[3:]
+
+
+def supports(q_BLHK, *k_BSHK, k_splits: int = 1) -> str | None:
+  """None if the kernel takes these queries and key sets (arrays or `plane`s), else why not
+  (callers fall back to XLA)."""
+  _, l, h, d = _shape(q_BLHK)
+  pow2 = lambda n: n >= 16 and n & (n - 1) == 0
+  if not (pow2(l) and pow2(d)):
+    return f"queries {l} and head dim {d} must be powers of two >= 16 (Triton tiles)"
+  for k in map(_shape, k_BSHK):
+    if k[2] != h:
+      return f"grouped heads (q {h}, k/v {k[2]})"
+    if k[1] % k_splits or key_block(k[1] // k_splits) is None:
+      return f"{k[1]} keys in {k_splits} splits are not a multiple of 16"
+  if k_splits > 1 and len(k_BSHK) > 1:
+    return "key splits over more than one key set"
+  return None
+
+
+def _kernel(*refs, num_sets, masked, scale):
+  """One (batch, head, key split) program: online softmax over its keys, set by set."""
+  q_ref, kv_refs = refs[0], refs[1:1 + 2 * num_sets]
+  len_ref = refs[1 + 2 * num_sets] if masked else None
+  o_ref, *stat_refs = refs[1 + 2 * num_sets + masked:]
+  q_LK = q_ref[...]
+  l, d = q_LK.shape
+  carry = (jnp.zeros((l, d), jnp.float32), jnp.full((l,), _NEG, jnp.float32),
+           jnp.zeros((l,), jnp.float32))
+  for k_ref, v_ref in zip(kv_refs[::2], kv_refs[1::2]):
+    n = k_ref.shape[0]
+    block = key_block(n)
+    start = pl.program_id(2) * n  # this split's first key (one set when split)
+    stop = start + n if len_ref is None else jnp.minimum(start + n, len_ref[...])
+
+    def body(i, carry, k_ref=k_ref, v_ref=v_ref, block=block, start=start, stop=stop):
+      o_LK, m_L, s_L = carry
+      rows = pl.ds(i * block, block)
+      logits_LS = jnp.einsum("lk,sk->ls", q_LK, k_ref[rows, :],
+                             preferred_element_type=jnp.float32) * scale
+      if len_ref is not None:
+        key_S = start + i * block + jnp.arange(block)
+        logits_LS = jnp.where((key_S < stop)[None, :], logits_LS, _NEG)
+      m_new = jnp.maximum(m_L, logits_LS.max(axis=1))
+      p_LS = jnp.exp(logits_LS - m_new[:, None])
+      rescale = jnp.exp(m_L - m_new)
+      pv_LK = jnp.einsum("ls,sk->lk", p_LS.astype(v_ref.dtype), v_ref[rows, :],
+                         preferred_element_type=jnp.float32)
+      return o_LK * rescale[:, None] + pv_LK, m_new, s_L * rescale + p_LS.sum(axis=1)
+
+    steps = n // block if len_ref is None else jnp.clip(pl.cdiv(stop - start, block), 0, n // block)
+    carry = jax.lax.fori_loop(0, steps, body, carry)
+  o_LK, m_L, s_L = carry
+  if stat_refs:  # split keys: unnormalised partials, merged outside
+    o_ref[...] = o_LK.astype(o_ref.dtype)
+    stat_refs[0][...], stat_refs[1][...] = m_L, s_L
+  else:
+    o_ref[...] = (o_LK / jnp.maximum(s_L, 1e-30)[:, None]).astype(o_ref.dtype)
+
+
+def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_kv=None, *,
+           k_splits: int = 1, num_warps: int = 4, num_stages: int = 2,
+           interpret: bool = False) -> jax.Array:
+  """softmax(q k^T / sqrt(K)) v over the first `kv_lengths_B` keys (all if None), and over
+  the keys of `extra_kv` = (k, v) after them if given: [B, L, H, K]. Any operand may be a
+  `plane` (array, g) instead of an array.
+
+  A row with no valid key returns zeros (XLA's masked softmax would return the mean of v).
+  """
+  sets = [(k_BSHK, v_BSHK)] + ([] if extra_kv is None else [tuple(extra_kv)])
+  if kv_lengths_B is not None and extra_kv is not None:
+    raise ValueError("decode attention: key lengths apply to a single key set")
+  why = supports(q_BLHK, *(k for k, _ in sets), k_splits=k_splits)
+  if why:
+    raise ValueError(f"decode attention: {why}")
+  b, l, h, d = _shape(q_BLHK)
+  q_src, q_g = plane(q_BLHK)
+  lengths = None if kv_lengths_B is None else kv_lengths_B.astype(jnp.int32)
+  q_spec = pl.BlockSpec((None, l, None, None, d), lambda bi, hi, j: (bi, 0, q_g, hi, 0))
+  in_specs, args = [q_spec], [q_src]
+  for kv in sets:
+    for src, g in map(plane, kv):
+      n = src.shape[1] // k_splits
+      in_specs.append(pl.BlockSpec((None, n, None, None, d),
+                                   lambda bi, hi, j, g=g: (bi, j, g, hi, 0)))
+      args.append(src)
+  if lengths is not None:
+    in_specs.append(pl.BlockSpec((None,), lambda bi, hi, j: (bi,)))
+    args.append(lengths)
+  dtype = q_src.dtype
+  if k_splits == 1:
+    out_shape = [jax.ShapeDtypeStruct((b, l, h, d), dtype)]
+    out_specs = [pl.BlockSpec((None, l, None, d), lambda bi, hi, j: (bi, 0, hi, 0))]
+  else:
+    stat_spec = pl.BlockSpec((None, None, None, l), lambda bi, hi, j: (bi, hi, j, 0))
+    out_shape = [jax.ShapeDtypeStruct((b, h, k_splits, l, d), jnp.float32)] + [
+        jax.ShapeDtypeStruct((b, h, k_splits, l), jnp.float32)] * 2
+    out_specs = [pl.BlockSpec((None, None, None, l, d), lambda bi, hi, j: (bi, hi, j, 0, 0)),
+                 stat_spec, stat_spec]
+  kernel = functools.partial(_kernel, num_sets=len(sets), masked=lengths is not None,
+                             scale=d ** -0.5)
+  outs = pl.pallas_call(
+      kernel, grid=(b, h, k_splits), in_specs=in_specs, out_specs=out_specs,
+      out_shape=out_shape, interpret=interpret, name="decode_attention",
+      compiler_params=plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages),
+  )(*args)
+  if k_splits == 1:
+    return outs[0]
+  o_BHJLK, m_BHJL, s_BHJL = outs
+  w_BHJL = jnp.exp(m_BHJL - m_BHJL.max(axis=2, keepdims=True))
+  o_BHLK = (o_BHJLK * w_BHJL[..., None]).sum(2) / jnp.maximum(
+      (s_BHJL * w_BHJL).sum(2), 1e-30)[..., None]
+  return o_BHLK.transpose(0, 2, 1, 3).astype(dtype)
