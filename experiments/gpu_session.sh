@@ -16,21 +16,28 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
 # The card's XLA target description, for deviceless kernel counts (experiments/targets/).
 python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
-# Variants are the script's arguments. By default, in order of what they can decide:
-# the serving layout (in-place K/V slots, joint q/k-norm reduction, one-call plan); the action
-# loop's attention as one Pallas kernel each, no K/V slots (522 kernels a step, not 732); with CUDA
-# graphs over the while loop (the loop is launch-bound: 763 kernels a step, 1.6 us idle after
-# each); with XLA attention in the prefill too (236 cuDNN/cuBLAS custom calls left 6.7 ms
-# idle in a 16 ms prefill); with cuBLAS instead of Triton split-K GEMMs; the rolled
-# baseline; no command buffers at all.
+# Variants are the script's arguments. By default, in order of what they can decide: the
+# serving layout with XLA attention in the loop (session 7, H100: plan 36.6 ms); the same with
+# the Pallas decode kernel (522 kernels a step, not 732; fixed-cache loop -1.9 ms, but +0.9
+# ms on a fresh cache); the Pallas loop without command buffers (if its fresh-cache cost is
+# command-buffer updates for the cache addresses, it goes); CUDA graphs over the while loop;
+# cuBLAS instead of Triton split-K GEMMs; XLA's dense attention in the prefill (236
+# cuDNN/cuBLAS custom calls left 6.7 ms idle in a 16 ms prefill); the rolled baseline; no
+# command buffers at all.
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   CB="xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
   CB1="$CB xla_gpu_graph_min_graph_size=1"
   P="serve=1 instruction=1 loop_impl=pallas"
-  set -- "$B" "$P" "$P $CB1" "$B $CB1" "$P $CB1 impl=xla kernel=dense" \
-    "$P xla_gpu_enable_triton_gemm=false" "" "$P xla_gpu_enable_command_buffer="
+  set -- "$B" "$P" "$P xla_gpu_enable_command_buffer=" "$B $CB1" \
+    "$B xla_gpu_enable_triton_gemm=false" "$B impl=xla kernel=dense" "" \
+    "$B xla_gpu_enable_command_buffer="
 fi
+# The loop's two attention shapes alone, kernel settings vs XLA (~1-2 min; DECODE=0 skips):
+# in the served loop the Pallas kernel's calls took 13.1 and 3.6 us and the trace cannot say
+# which is self- and which cross-attention.
+(( ${DECODE:-1} )) && step 120 python -m experiments.bench_decode_attention --calls 10 \
+  --out "$OUT/decode.jsonl"
 step $(( deadline - $(date +%s) - ${DISPATCH:-1} * 90 - 5 )) python -m experiments.bench_infer \
   --calls ${CALLS:-50} --trace /tmp/trace --out "$OUT/infer.jsonl" --variants "$@"
 # Host cost per call with the serving layout's 1,357 weight buffers (tiny widths): on this

@@ -34,6 +34,24 @@ def test_kernel_equals_xla_attention(k_splits, lengths):
                                                        interpret=True), out, atol=1e-6)
 
 
+@pytest.mark.parametrize("k_splits", [1, 3])
+def test_two_key_sets_equal_attention_over_their_concatenation(k_splits):
+  """Cached prefix + own rows, the own rows given as planes of larger arrays (as the action
+  loop passes its rope output and fused q|k|v GEMM output); split, the own set goes whole to
+  the last split."""
+  q, kp, vp = _qkv(s=96)
+  _, ko, vo = _qkv(s=32, seed=1)
+  qk = jnp.stack([q, ko], axis=2)  # [B, L, 2, H, K]
+  y = jnp.stack([ko * 0, ko * 0 + 5.0, vo], axis=2)  # v is plane 2; the others must not leak
+  ref = jax.nn.dot_product_attention(q, jnp.concatenate([kp, ko], 1), jnp.concatenate([vp, vo], 1))
+  out = decode_attention.attend((qk, 0), kp, vp, extra_kv=((qk, 1), (y, 2)), k_splits=k_splits,
+                                interpret=True)
+  np.testing.assert_allclose(out, ref, rtol=2e-5, atol=2e-5)
+  np.testing.assert_array_equal(decode_attention.unplane((y, 2)), vo)
+  with pytest.raises(ValueError, match="plane 3"):
+    decode_attention.plane((y, 3))
+
+
 def test_bf16_kernel_stays_within_bf16_tolerance():
   q, k, v = _qkv(b=1, l=32, h=4, s=416, dtype=jnp.bfloat16)
   f32 = lambda x: x.astype(jnp.float32)
@@ -47,7 +65,7 @@ def test_unsupported_shapes_are_named_and_fall_back_to_xla():
   q32 = _qkv()[0]
   assert "queries 24" in decode_attention.supports(q, k)
   assert "not a multiple of 16" in decode_attention.supports(*_qkv(s=40)[:2])
-  assert "more than one key set" in decode_attention.supports(q32, k, k, k_splits=2)
+  assert "40 keys in 1 splits" in decode_attention.supports(q32, k, _qkv(s=40)[1], k_splits=3)
   assert "grouped heads" in decode_attention.supports(q32, k[:, :, :1])
   with pytest.raises(ValueError, match="queries 24"):
     decode_attention.attend(q, k, v, interpret=True)

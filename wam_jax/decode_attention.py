@@ -7,7 +7,8 @@ with a launch gap after it (H100, session 5: ~1.6 us idle per kernel, 7 attentio
 and streams the keys in blocks with an online softmax (flash attention's recurrence), so a
 self- or cross-attention is one launch. 32 queries fill the tensor-core tiles (M >= 16) that
 a single decode query would leave idle; parallelism is batch x heads (24 self, 8 cross) and,
-when `k_splits` > 1, key splits merged by one XLA fusion.
+when `k_splits` > 1, splits of the first key set (later sets go to the last split) merged by
+one XLA fusion.
 
 The keys may come as two sets read where they lie — the cached prefix and the step's own
 rows — so the action loop writes no K/V into a joint buffer (2 kernels per layer and step).
@@ -27,9 +28,10 @@ from jax.experimental.pallas import triton as plgpu
 _NEG = -0.7 * float(jnp.finfo(jnp.float32).max)  # masked logit: exp underflows to 0, no inf-inf
 
 
-def key_block(num_keys: int) -> int | None:
-  """Keys per step of the online softmax: the largest tile of 64, 32 or 16 dividing them."""
-  return next((b for b in (64, 32, 16) if num_keys % b == 0), None)
+def key_block(num_keys: int, max_block: int = 64) -> int | None:
+  """Keys per step of the online softmax: the largest power-of-two tile from 16 to
+  `max_block` dividing them."""
+  return next((b for b in (128, 64, 32, 16) if b <= max_block and num_keys % b == 0), None)
 
 
 def plane(x) -> tuple[jax.Array, int]:
@@ -61,17 +63,16 @@ def supports(q_BLHK, *k_BSHK, k_splits: int = 1) -> str | None:
   pow2 = lambda n: n >= 16 and n & (n - 1) == 0
   if not (pow2(l) and pow2(d)):
     return f"queries {l} and head dim {d} must be powers of two >= 16 (Triton tiles)"
-  for k in map(_shape, k_BSHK):
+  for i, k in enumerate(map(_shape, k_BSHK)):
+    splits = k_splits if i == 0 else 1  # later sets go whole to the last split
     if k[2] != h:
       return f"grouped heads (q {h}, k/v {k[2]})"
-    if k[1] % k_splits or key_block(k[1] // k_splits) is None:
-      return f"{k[1]} keys in {k_splits} splits are not a multiple of 16"
-  if k_splits > 1 and len(k_BSHK) > 1:
-    return "key splits over more than one key set"
+    if k[1] % splits or key_block(k[1] // splits) is None:
+      return f"{k[1]} keys in {splits} splits are not a multiple of 16"
   return None
 
 
-def _kernel(*refs, num_sets, masked, scale):
+def _kernel(*refs, num_sets, masked, scale, max_block, split_count):
   """One (batch, head, key split) program: online softmax over its keys, set by set."""
   q_ref, kv_refs = refs[0], refs[1:1 + 2 * num_sets]
   len_ref = refs[1 + 2 * num_sets] if masked else None
@@ -80,10 +81,11 @@ def _kernel(*refs, num_sets, masked, scale):
   l, d = q_LK.shape
   carry = (jnp.zeros((l, d), jnp.float32), jnp.full((l,), _NEG, jnp.float32),
            jnp.zeros((l,), jnp.float32))
-  for k_ref, v_ref in zip(kv_refs[::2], kv_refs[1::2]):
+  split = pl.program_id(2)
+  for s, (k_ref, v_ref) in enumerate(zip(kv_refs[::2], kv_refs[1::2])):
     n = k_ref.shape[0]
-    block = key_block(n)
-    start = pl.program_id(2) * n  # this split's first key (one set when split)
+    block = key_block(n, max_block)
+    start = split * n if s == 0 else 0  # the first set is split; later ones read whole
     stop = start + n if len_ref is None else jnp.minimum(start + n, len_ref[...])
 
     def body(i, carry, k_ref=k_ref, v_ref=v_ref, block=block, start=start, stop=stop):
@@ -102,7 +104,11 @@ def _kernel(*refs, num_sets, masked, scale):
       return o_LK * rescale[:, None] + pv_LK, m_new, s_L * rescale + p_LS.sum(axis=1)
 
     steps = n // block if len_ref is None else jnp.clip(pl.cdiv(stop - start, block), 0, n // block)
-    carry = jax.lax.fori_loop(0, steps, body, carry)
+    run = lambda carry, steps=steps, body=body: jax.lax.fori_loop(0, steps, body, carry)
+    if s > 0 and split_count > 1:  # by the last split only
+      carry = jax.lax.cond(split == split_count - 1, run, lambda carry: carry, carry)
+    else:
+      carry = run(carry)
   o_LK, m_L, s_L = carry
   if stat_refs:  # split keys: unnormalised partials, merged outside
     o_ref[...] = o_LK.astype(o_ref.dtype)
@@ -112,7 +118,7 @@ def _kernel(*refs, num_sets, masked, scale):
 
 
 def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_kv=None, *,
-           k_splits: int = 1, num_warps: int = 4, num_stages: int = 2,
+           k_splits: int = 1, max_block: int = 64, num_warps: int = 4, num_stages: int = 2,
            interpret: bool = False) -> jax.Array:
   """softmax(q k^T / sqrt(K)) v over the first `kv_lengths_B` keys (all if None), and over
   the keys of `extra_kv` = (k, v) after them if given: [B, L, H, K]. Any operand may be a
@@ -131,11 +137,13 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   lengths = None if kv_lengths_B is None else kv_lengths_B.astype(jnp.int32)
   q_spec = pl.BlockSpec((None, l, None, None, d), lambda bi, hi, j: (bi, 0, q_g, hi, 0))
   in_specs, args = [q_spec], [q_src]
-  for kv in sets:
+  for s, kv in enumerate(sets):
     for src, g in map(plane, kv):
-      n = src.shape[1] // k_splits
-      in_specs.append(pl.BlockSpec((None, n, None, None, d),
-                                   lambda bi, hi, j, g=g: (bi, j, g, hi, 0)))
+      if s == 0:
+        n, index = src.shape[1] // k_splits, lambda bi, hi, j, g=g: (bi, j, g, hi, 0)
+      else:
+        n, index = src.shape[1], lambda bi, hi, j, g=g: (bi, 0, g, hi, 0)
+      in_specs.append(pl.BlockSpec((None, n, None, None, d), index))
       args.append(src)
   if lengths is not None:
     in_specs.append(pl.BlockSpec((None,), lambda bi, hi, j: (bi,)))
@@ -151,7 +159,7 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
     out_specs = [pl.BlockSpec((None, None, None, l, d), lambda bi, hi, j: (bi, hi, j, 0, 0)),
                  stat_spec, stat_spec]
   kernel = functools.partial(_kernel, num_sets=len(sets), masked=lengths is not None,
-                             scale=d ** -0.5)
+                             scale=d ** -0.5, max_block=max_block, split_count=k_splits)
   outs = pl.pallas_call(
       kernel, grid=(b, h, k_splits), in_specs=in_specs, out_specs=out_specs,
       out_shape=out_shape, interpret=interpret, name="decode_attention",
