@@ -75,8 +75,9 @@ def test_unsupported_shapes_are_named_and_fall_back_to_xla():
 
 
 def test_action_loop_with_pallas_attention_equals_xla():
-  """The whole served action loop (self-attention over 4P + H_a = 64 slots, cross-attention
-  over the padded action context) with the kernel in place of XLA's attention."""
+  """The whole served action loop (self-attention over the 4P cached prefix and the step's
+  own H_a rows, 64 keys; cross-attention over the padded action context) with the kernel in
+  place of XLA's attention."""
   base = configs.get("tiny", canvas_width=128)  # 8 tokens per frame: 4P + 32 = 64 keys
   assert 4 * base.tokens_per_frame + base.action_horizon == 64
   model = WorldActionModel(dataclasses.replace(base, action_attention_impl="xla"),
