@@ -102,8 +102,15 @@ def _fallback(q_BLHK, k_BSHK, mask, why) -> str:
   return "xla"
 
 
-def _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B=None, extra_kv=None):
-  """The Triton kernel where the program runs on CUDA; interpreted elsewhere (CPU tests)."""
+def _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B=None, extra_kv=None, mask=None):
+  """The decode kernel's output — the Triton kernel where the program runs on CUDA,
+  interpreted elsewhere (CPU tests) — or None where it rejects the inputs (reported once)."""
+  extra_k = () if extra_kv is None else (extra_kv[0],)
+  why = "a dense mask" if mask is not None else decode_attention.supports(q_BLHK, k_BSHK, *extra_k)
+  if why:
+    _fallback(decode_attention.unplane(q_BLHK), decode_attention.unplane(k_BSHK), mask,
+              f"Pallas: {why}")
+    return None
   run = lambda interpret: decode_attention.attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B,
                                                   extra_kv, interpret=interpret)
   return jax.lax.platform_dependent(cuda=lambda: run(False), default=lambda: run(True))
@@ -119,10 +126,10 @@ def sdpa(q_BLHK, k_BSHK, v_BSHK, mask=None, implementation: str | None = None,
   """
   kwargs = dict(mask=mask, key_value_seq_lengths=kv_lengths_B)
   if implementation == "pallas":
-    why = "a dense mask" if mask is not None else decode_attention.supports(q_BLHK, k_BSHK)
-    if why is None:
-      return _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B)
-    implementation = _fallback(q_BLHK, k_BSHK, mask, f"Pallas: {why}")
+    out = _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B, mask=mask)
+    if out is not None:
+      return out
+    implementation = "xla"
   if implementation == "cudnn":
     try:
       return jax.nn.dot_product_attention(q_BLHK, k_BSHK, v_BSHK, implementation="cudnn", **kwargs)
@@ -161,12 +168,11 @@ def cached_attention(q_BLHK, prefix_kv, own_kv, implementation: str | None = Non
   both key sets where they lie — q and the own K/V may be `decode_attention.plane`s of the
   arrays that computed them; anything else attends to their concatenation."""
   if implementation == "pallas":
-    why = decode_attention.supports(q_BLHK, prefix_kv[0], own_kv[0])
-    if why is None:
-      return _pallas(q_BLHK, *prefix_kv, extra_kv=own_kv)
+    out = _pallas(q_BLHK, *prefix_kv, extra_kv=own_kv)
+    if out is not None:
+      return out
+    implementation = "xla"
   q_BLHK, k_own, v_own = map(decode_attention.unplane, (q_BLHK, *own_kv))
-  if implementation == "pallas":
-    implementation = _fallback(q_BLHK, prefix_kv[0], None, f"Pallas: {why}")
   cat = lambda a, b: jnp.concatenate([a, b.astype(a.dtype)], axis=1)
   return sdpa(q_BLHK, cat(prefix_kv[0], k_own), cat(prefix_kv[1], v_own),
               implementation=implementation)

@@ -69,9 +69,9 @@ class Attention(nnx.Module):
   def query_key_value(self, x_BLD: jax.Array, joint: bool = False):
     """Self-attention q, k, v [B, L, H, K], q and k normed.
 
-    `joint`: (qk [B, L, 2, H, K], (v_src [B, L, G, H, K], g)) — q and k as one array, and v
-    as plane g of a G-plane array (the fused GEMM's own output: no copy of its v columns),
-    for a kernel that reads its operands where they lie.
+    `joint`: (qk [B, L, 2, H, K], v) — q and k as one array, and v as a
+    `decode_attention.plane` of the fused GEMM's own output (no copy of its v columns), or
+    an array when unfused — for a kernel that reads its operands where they lie.
     """
     b, l, _ = x_BLD.shape
     if self.qkv is None:
@@ -79,7 +79,7 @@ class Attention(nnx.Module):
       if not joint:
         return self._heads(self.norm_q(q)), self._heads(self.norm_k(k)), self._heads(v)
       qk = jnp.stack([self.norm_q(q), self.norm_k(k)], axis=2)
-      return qk.reshape(b, l, 2, -1, self.head_dim), (v.reshape(b, l, 1, -1, self.head_dim), 0)
+      return qk.reshape(b, l, 2, -1, self.head_dim), self._heads(v)
     y = self.qkv.project(x_BLD)
     inner = self.qkv.sizes[0]
     qk = self.norm_qk(y[..., :2 * inner].reshape(b, l, 2, inner))

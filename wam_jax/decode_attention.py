@@ -88,7 +88,7 @@ def _kernel(*refs, num_sets, masked, scale, max_block, split_count):
     start = split * n if s == 0 else 0  # the first set is split; later ones read whole
     stop = start + n if len_ref is None else jnp.minimum(start + n, len_ref[...])
 
-    def body(i, carry, k_ref=k_ref, v_ref=v_ref, block=block, start=start, stop=stop):
+    def body(i, carry):  # traced within this iteration: no late-binding closure
       o_LK, m_L, s_L = carry
       rows = pl.ds(i * block, block)
       logits_LS = jnp.einsum("lk,sk->ls", q_LK, k_ref[rows, :],
@@ -104,7 +104,7 @@ def _kernel(*refs, num_sets, masked, scale, max_block, split_count):
       return o_LK * rescale[:, None] + pv_LK, m_new, s_L * rescale + p_LS.sum(axis=1)
 
     steps = n // block if len_ref is None else jnp.clip(pl.cdiv(stop - start, block), 0, n // block)
-    run = lambda carry, steps=steps, body=body: jax.lax.fori_loop(0, steps, body, carry)
+    run = lambda carry: jax.lax.fori_loop(0, steps, body, carry)
     if s > 0 and split_count > 1:  # by the last split only
       carry = jax.lax.cond(split == split_count - 1, run, lambda carry: carry, carry)
     else:
