@@ -151,7 +151,8 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
   if trace_dir:
     os.makedirs(trace_dir, exist_ok=True)
     for name, fn, compiled in (("prefill", lambda: pre_c(w, obs, ins), pre_c),
-                               ("loop", lambda: samp_c(w, cache, key(1), None, n0), samp_c)):
+                               ("loop", lambda: samp_c(w, cache, key(1), None, n0), samp_c),
+                               ("plan", lambda: plan_c(w, obs, ins, key(1), None, n0), plan_c)):
       d = tempfile.mkdtemp(dir=trace_dir, prefix=name + "-")
       with jax.profiler.trace(d, create_perfetto_trace=True):
         for _ in range(3):

@@ -70,6 +70,24 @@ def idle_gaps(spans: list[tuple[float, float]], calls: int, long_us: float = 100
           "largest_ms": round(max(gaps, default=0.0) / 1e3, 3)}
 
 
+def long_gaps(kernels: list[dict], shapes: dict[str, str] | None = None, long_us: float = 100.0,
+              top: int = 8) -> list[dict]:
+  """The largest idle gaps with where they fall: the kernel before and after (family) and the
+  start offset in ms from the first kernel, so a stall inside a call (a graph update, a host
+  sync per loop iteration) is told apart from the host time between calls."""
+  ordered = sorted(kernels, key=lambda e: e["ts"])
+  t0, end, before, found = ordered[0]["ts"], None, None, []
+  for e in ordered:
+    if end is not None and e["ts"] - end >= long_us:
+      found.append({"ms": round((e["ts"] - end) / 1e3, 3), "at_ms": round((end - t0) / 1e3, 3),
+                    "after": kernel_family(before, shapes)[:60],
+                    "before": kernel_family(e["name"], shapes)[:60]})
+    stop = e["ts"] + e.get("dur", 0.0)
+    if end is None or stop > end:
+      end, before = stop, e["name"]
+  return sorted(found, key=lambda g: -g["ms"])[:top]
+
+
 def summarize(path: str, calls: int = 1, top: int = 10, hlo_text: str | None = None) -> dict:
   """Per-call kernel count, busy and span time (ms), idle gaps, the top kernels by total time
   (by name and by family, numeric suffix dropped) and the top host-side events."""
@@ -95,6 +113,7 @@ def summarize(path: str, calls: int = 1, top: int = 10, hlo_text: str | None = N
       host[kernel_family(e["name"])].append(e.get("dur", 0.0))
   return {
       "device_events": len(kernels) // calls,
+      "long_gaps": long_gaps(kernels, shapes),
       "busy_ms": round(_union_us(spans) / calls / 1e3, 3),
       "span_ms": round(span / calls / 1e3, 3),
       "top": _ranked(by_name, calls, top),

@@ -94,6 +94,12 @@ def test_idle_gaps_split_launch_latency_from_host_stalls():
   g = trace_summary.idle_gaps(spans, calls=2)
   assert g == {"short_ms": 0.009, "short_count": 1.5, "long_ms": 0.2, "long_count": 0.5,
                "largest_ms": 0.4}
+  kernels = [{"name": f"k_{i}", "ts": a, "dur": b - a} for i, (a, b) in enumerate(spans)]
+  assert trace_summary.long_gaps(kernels) == [
+      {"ms": 0.4, "at_ms": 0.04, "after": "k", "before": "k"}]
+  kernels[3]["name"] = "gemm_fusion_dot_7"
+  assert trace_summary.long_gaps(kernels, {"gemm_fusion_dot_7": "bf16[32,9216]"})[0]["before"] == (
+      "gemm_fusion_dot bf16[32,9216]")
 
 
 def test_dispatch_bench_shows_the_state_flatten_cost():
