@@ -48,3 +48,15 @@ def test_rotation_is_relative_and_norm_preserving():
   assert abs(a - score([1.5, 2, 3], [0.5, 1, 1])) > 1e-3
   c, s = rope.tables(np.array([[0.7, 1.3, 2.9]]), 32, 10000.0)
   np.testing.assert_allclose(jnp.linalg.norm(rope.apply(q, c, s)), jnp.linalg.norm(q), rtol=1e-6)
+
+
+def test_apply_is_wans_complex_rotation_bit_for_bit():
+  """Wan rotates (x_2i + i x_2i+1) by e^{i angle}; the pair-reversal form must give the same
+  fp32 products and sums, so the serving kernel fusion changes no bit."""
+  rng = np.random.default_rng(1)
+  x = rng.standard_normal((2, 5, 3, 2, 16)).astype(np.float32)  # [B, L, q|k.., H, K]
+  cos, sin = rope.tables(rng.uniform(0, 9, (5, 3)), 16, 10000.0)
+  x0, x1 = x[..., 0::2], x[..., 1::2]
+  c, s = cos[None, :, None, None], sin[None, :, None, None]
+  want = np.stack([x0 * c - x1 * s, x0 * s + x1 * c], -1).reshape(x.shape)
+  np.testing.assert_array_equal(np.asarray(rope.apply(jnp.asarray(x), cos, sin)), want)

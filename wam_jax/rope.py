@@ -50,12 +50,16 @@ def tables(positions: np.ndarray, head_dim: int, theta: float) -> tuple[np.ndarr
 
 def apply(x_BLHK: jax.Array, cos_LK: jax.Array, sin_LK: jax.Array) -> jax.Array:
   """Rotate adjacent channel pairs of x [B, L, ..., K] (any axes between tokens and channels,
-  e.g. heads, or q|k and heads) by per-token angles [L, K/2]."""
+  e.g. heads, or q|k and heads) by per-token angles [L, K/2].
+
+  As x * cos + swap(x) * (-sin, sin) with swap a reversal of each pair: the same products and
+  sums as the rotation (bit for bit), but elementwise, so XLA fuses it into the producer (the
+  q|k norm) where a stack of the two halves was a concatenate kernel of its own.
+  """
   dtype = x_BLHK.dtype
   x = x_BLHK.astype(jnp.float32).reshape(*x_BLHK.shape[:-1], -1, 2)
-  x0, x1 = x[..., 0], x[..., 1]
-  per_token = (1, cos_LK.shape[0]) + (1,) * (x_BLHK.ndim - 3) + (cos_LK.shape[1],)
+  per_token = (1, cos_LK.shape[0]) + (1,) * (x_BLHK.ndim - 3) + (cos_LK.shape[1], 1)
   cos = jnp.asarray(cos_LK).reshape(per_token)
-  sin = jnp.asarray(sin_LK).reshape(per_token)
-  out = jnp.stack([x0 * cos - x1 * sin, x0 * sin + x1 * cos], axis=-1)
+  sin = jnp.asarray(sin_LK).reshape(per_token) * jnp.array([-1.0, 1.0], jnp.float32)
+  out = x * cos + jax.lax.rev(x, (x.ndim - 1,)) * sin
   return out.reshape(x_BLHK.shape).astype(dtype)
