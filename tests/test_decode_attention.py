@@ -9,7 +9,7 @@ import pytest
 from flax import nnx
 
 from conftest import randomize_heads
-from wam_jax import attention, configs, decode_attention, inference
+from wam_jax import attention, configs, decode_attention, inference, rope
 from wam_jax.batch import example_batch, observation
 from wam_jax.model import WorldActionModel
 
@@ -50,6 +50,28 @@ def test_two_key_sets_equal_attention_over_their_concatenation(k_splits):
   np.testing.assert_array_equal(decode_attention.unplane((y, 2)), vo)
   with pytest.raises(ValueError, match="plane 3"):
     decode_attention.plane((y, 3))
+
+
+@pytest.mark.parametrize("k_splits", [1, 3])
+def test_rotary_in_kernel_equals_rotating_first(k_splits):
+  """q and the own keys unrotated with the queries' tables: the kernel rotates them on chip
+  (strided even/odd halves) and must equal `rope.apply` then attention; the cached keys are
+  taken as already rotated. The XLA fallback of `cached_attention` rotates the same way."""
+  q, kp, vp = _qkv(s=96)
+  _, ko, vo = _qkv(s=32, seed=1)
+  qk = jnp.stack([q, ko], axis=2)
+  cos, sin = rope.tables(np.random.default_rng(0).uniform(0, 9, (32, 3)), 128, 10000.0)
+  rq, rk = rope.apply(q, cos, sin), rope.apply(ko, cos, sin)
+  ref = jax.nn.dot_product_attention(rq, jnp.concatenate([kp, rk], 1),
+                                     jnp.concatenate([vp, vo], 1))
+  out = decode_attention.attend((qk, 0), kp, vp, extra_kv=((qk, 1), vo), rope=(cos, sin),
+                                k_splits=k_splits, interpret=True)
+  np.testing.assert_allclose(out, ref, rtol=2e-5, atol=2e-5)
+  xla = attention.cached_attention((qk, 0), (kp, vp), ((qk, 1), vo), "xla", rope=(cos, sin))
+  np.testing.assert_allclose(xla, ref, rtol=2e-6, atol=2e-6)
+  assert float(jnp.abs(out - attention.cached_attention((qk, 0), (kp, vp), ((qk, 1), vo),
+                                                        "xla")).max()) > 1e-2  # rope matters
+  assert "one key per query" in decode_attention.supports(q, kp, rope=True)
 
 
 def test_bf16_kernel_stays_within_bf16_tolerance():

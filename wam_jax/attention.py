@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from wam_jax import decode_attention
+from wam_jax import rope as rotary
 
 ANCHOR, RECENT, CURRENT, DELTA, FUTURE, ACTION = "A", "R", "C", "Delta", "F", "Act"
 OBSERVED = (ANCHOR, RECENT, CURRENT)
@@ -102,17 +103,18 @@ def _fallback(q_BLHK, k_BSHK, mask, why) -> str:
   return "xla"
 
 
-def _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B=None, extra_kv=None, mask=None):
+def _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B=None, extra_kv=None, mask=None, rope=None):
   """The decode kernel's output — the Triton kernel where the program runs on CUDA,
   interpreted elsewhere (CPU tests) — or None where it rejects the inputs (reported once)."""
   extra_k = () if extra_kv is None else (extra_kv[0],)
-  why = "a dense mask" if mask is not None else decode_attention.supports(q_BLHK, k_BSHK, *extra_k)
+  why = "a dense mask" if mask is not None else decode_attention.supports(
+      q_BLHK, k_BSHK, *extra_k, rope=rope is not None)
   if why:
     _fallback(decode_attention.unplane(q_BLHK), decode_attention.unplane(k_BSHK), mask,
               f"Pallas: {why}")
     return None
   run = lambda interpret: decode_attention.attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B,
-                                                  extra_kv, interpret=interpret)
+                                                  extra_kv, rope=rope, interpret=interpret)
   return jax.lax.platform_dependent(cuda=lambda: run(False), default=lambda: run(True))
 
 
@@ -162,17 +164,22 @@ def directed_attention(q_BLHK: jax.Array, k_BSHK: jax.Array, v_BSHK: jax.Array,
   return outs[0] if len(outs) == 1 else jnp.concatenate(outs, axis=1)
 
 
-def cached_attention(q_BLHK, prefix_kv, own_kv, implementation: str | None = None):
+def cached_attention(q_BLHK, prefix_kv, own_kv, implementation: str | None = None, rope=None):
   """Queries that may attend to every cached prefix key and to their own keys (the action
   rows of the action loop: ALLOWED[ACTION] covers the whole prefill layout). "pallas" reads
   both key sets where they lie — q and the own K/V may be `decode_attention.plane`s of the
-  arrays that computed them; anything else attends to their concatenation."""
+  arrays that computed them; anything else attends to their concatenation.
+
+  `rope` = (cos, sin) of the query tokens: q and the own keys are given unrotated (the
+  cached keys rotated), and are rotated here — by the kernel, on chip, for "pallas"."""
   if implementation == "pallas":
-    out = _pallas(q_BLHK, *prefix_kv, extra_kv=own_kv)
+    out = _pallas(q_BLHK, *prefix_kv, extra_kv=own_kv, rope=rope)
     if out is not None:
       return out
     implementation = "xla"
   q_BLHK, k_own, v_own = map(decode_attention.unplane, (q_BLHK, *own_kv))
+  if rope is not None:
+    q_BLHK, k_own = (rotary.apply(x, *rope) for x in (q_BLHK, k_own))
   cat = lambda a, b: jnp.concatenate([a, b.astype(a.dtype)], axis=1)
   return sdpa(q_BLHK, cat(prefix_kv[0], k_own), cat(prefix_kv[1], v_own),
               implementation=implementation)

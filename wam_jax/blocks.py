@@ -117,15 +117,16 @@ class DiTBlock(nnx.Module):
     table = self.modulation[...][None, None] + e0_BS6D.astype(jnp.float32)
     return tuple(table[:, :, i] for i in range(6))
 
-  def qkv(self, x_BLD, mod, cos, sin, joint: bool = False):
-    """Self-attention q, k, v [B, L, H, K]; q and k normed then rotated (`joint`: as
-    `Attention.query_key_value`'s (qk, v source))."""
-    h = layers.adaln(x_BLD, mod[0], mod[1], self.eps)
-    if joint:
-      qk, v_src = self.self_attn.query_key_value(h, joint=True)
-      return rope.apply(qk, cos, sin), v_src
-    q, k, v = self.self_attn.query_key_value(h)
+  def qkv(self, x_BLD, mod, cos, sin):
+    """Self-attention q, k, v [B, L, H, K]; q and k normed then rotated."""
+    q, k, v = self.self_attn.query_key_value(layers.adaln(x_BLD, mod[0], mod[1], self.eps))
     return rope.apply(q, cos, sin), rope.apply(k, cos, sin), v
+
+  def qk_v(self, x_BLD, mod):
+    """`Attention.query_key_value`'s joint (qk, v source): q and k normed, not rotated (the
+    decode kernel rotates them on chip)."""
+    return self.self_attn.query_key_value(layers.adaln(x_BLD, mod[0], mod[1], self.eps),
+                                          joint=True)
 
   def context_kv(self, ctx_BCD: jax.Array) -> tuple[jax.Array, jax.Array]:
     return self.cross_attn.key_value(ctx_BCD)
@@ -215,8 +216,9 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
   else:  # the directed mask lets the action rows see every key: one unmasked call
     assert attention.group_plan(q_layout, k_layout) == (((0, x_a.shape[1]),
                                                          ((0, attention.length(k_layout)),)),)
-    qk, v_src = block.qkv(x_a, mod, action.cos, action.sin, joint=True)
+    qk, v_src = block.qk_v(x_a, mod)
     prefix = tuple(x.astype(qk.dtype) for x in slots_kv)
-    o = attention.cached_attention((qk, 0), prefix, ((qk, 1), v_src), impl)
+    o = attention.cached_attention((qk, 0), prefix, ((qk, 1), v_src), impl,
+                                   rope=(action.cos, action.sin))
   x_a = block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl)
   return x_a, slots_kv

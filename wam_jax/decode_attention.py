@@ -56,13 +56,15 @@ def _shape(x) -> tuple[int, ...]:
   return src.shape[:2] + src.shape[3:]
 
 
-def supports(q_BLHK, *k_BSHK, k_splits: int = 1) -> str | None:
+def supports(q_BLHK, *k_BSHK, k_splits: int = 1, rope: bool = False) -> str | None:
   """None if the kernel takes these queries and key sets (arrays or `plane`s), else why not
   (callers fall back to XLA)."""
   _, l, h, d = _shape(q_BLHK)
   pow2 = lambda n: n >= 16 and n & (n - 1) == 0
-  if not (pow2(l) and pow2(d)):
+  if not (pow2(l) and pow2(d if not rope else d // 2)):
     return f"queries {l} and head dim {d} must be powers of two >= 16 (Triton tiles)"
+  if rope and (len(k_BSHK) < 2 or _shape(k_BSHK[-1])[1] != l):
+    return "rotary keys must be a last key set of one key per query"
   for i, k in enumerate(map(_shape, k_BSHK)):
     splits = k_splits if i == 0 else 1  # later sets go whole to the last split
     if k[2] != h:
@@ -72,13 +74,31 @@ def supports(q_BLHK, *k_BSHK, k_splits: int = 1) -> str | None:
   return None
 
 
-def _kernel(*refs, num_sets, masked, scale, max_block, split_count):
-  """One (batch, head, key split) program: online softmax over its keys, set by set."""
+def _rotate(even, odd, cos, sin):
+  """Rotate channel pairs (2i, 2i+1) given as their even and odd halves (`rope.apply`'s
+  products and sums), in fp32, back in the operands' dtype."""
+  e, o = even.astype(jnp.float32), odd.astype(jnp.float32)
+  return (e * cos - o * sin).astype(even.dtype), (o * cos + e * sin).astype(even.dtype)
+
+
+def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count):
+  """One (batch, head, key split) program: online softmax over its keys, set by set.
+
+  `rotary`: q and the last set's keys (one per query) arrive unrotated with the queries'
+  cos/sin tables, and are rotated here, as even and odd channel halves read by strided
+  loads; logits are then the sum of the two halves' products (no interleaving on chip)."""
   q_ref, kv_refs = refs[0], refs[1:1 + 2 * num_sets]
-  len_ref = refs[1 + 2 * num_sets] if masked else None
-  o_ref, *stat_refs = refs[1 + 2 * num_sets + masked:]
-  q_LK = q_ref[...]
-  l, d = q_LK.shape
+  rest = list(refs[1 + 2 * num_sets:])
+  len_ref = rest.pop(0) if masked else None
+  cos_ref, sin_ref = (rest.pop(0), rest.pop(0)) if rotary else (None, None)
+  o_ref, *stat_refs = rest
+  l, d = q_ref.shape
+  if rotary:
+    half = lambda ref, rows, g: ref[rows, pl.ds(g, d // 2, stride=2)]
+    q_parts = _rotate(half(q_ref, slice(None), 0), half(q_ref, slice(None), 1), cos_ref[...],
+                      sin_ref[...])
+  else:
+    q_parts = (q_ref[...],)
   carry = (jnp.zeros((l, d), jnp.float32), jnp.full((l,), _NEG, jnp.float32),
            jnp.zeros((l,), jnp.float32))
   split = pl.program_id(2)
@@ -87,12 +107,19 @@ def _kernel(*refs, num_sets, masked, scale, max_block, split_count):
     block = key_block(n, max_block)
     start = split * n if s == 0 else 0  # the first set is split; later ones read whole
     stop = start + n if len_ref is None else jnp.minimum(start + n, len_ref[...])
+    own = rotary and s == num_sets - 1
 
     def body(i, carry):  # traced within this iteration: no late-binding closure
       o_LK, m_L, s_L = carry
       rows = pl.ds(i * block, block)
-      logits_LS = jnp.einsum("lk,sk->ls", q_LK, k_ref[rows, :],
-                             preferred_element_type=jnp.float32) * scale
+      if rotary:
+        k_parts = (half(k_ref, rows, 0), half(k_ref, rows, 1))
+        if own:
+          k_parts = _rotate(*k_parts, cos_ref[rows, :], sin_ref[rows, :])
+      else:
+        k_parts = (k_ref[rows, :],)
+      logits_LS = sum(jnp.einsum("lk,sk->ls", qp, kp, preferred_element_type=jnp.float32)
+                      for qp, kp in zip(q_parts, k_parts)) * scale
       if len_ref is not None:
         key_S = start + i * block + jnp.arange(block)
         logits_LS = jnp.where((key_S < stop)[None, :], logits_LS, _NEG)
@@ -118,18 +145,22 @@ def _kernel(*refs, num_sets, masked, scale, max_block, split_count):
 
 
 def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_kv=None, *,
-           k_splits: int = 1, max_block: int = 64, num_warps: int = 4, num_stages: int = 2,
-           interpret: bool = False) -> jax.Array:
+           rope=None, k_splits: int = 1, max_block: int = 64, num_warps: int = 4,
+           num_stages: int = 2, interpret: bool = False) -> jax.Array:
   """softmax(q k^T / sqrt(K)) v over the first `kv_lengths_B` keys (all if None), and over
   the keys of `extra_kv` = (k, v) after them if given: [B, L, H, K]. Any operand may be a
   `plane` (array, g) instead of an array.
+
+  `rope` = (cos, sin) [L, K/2] of the query tokens: q and the `extra_kv` keys (the queries'
+  own, one per query) come unrotated and are rotated on chip (`rope.apply`), so the rotation
+  is no kernel of its own; the first set's keys are taken as already rotated (the cache).
 
   A row with no valid key returns zeros (XLA's masked softmax would return the mean of v).
   """
   sets = [(k_BSHK, v_BSHK)] + ([] if extra_kv is None else [tuple(extra_kv)])
   if kv_lengths_B is not None and extra_kv is not None:
     raise ValueError("decode attention: key lengths apply to a single key set")
-  why = supports(q_BLHK, *(k for k, _ in sets), k_splits=k_splits)
+  why = supports(q_BLHK, *(k for k, _ in sets), k_splits=k_splits, rope=rope is not None)
   if why:
     raise ValueError(f"decode attention: {why}")
   b, l, h, d = _shape(q_BLHK)
@@ -148,6 +179,9 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   if lengths is not None:
     in_specs.append(pl.BlockSpec((None,), lambda bi, hi, j: (bi,)))
     args.append(lengths)
+  if rope is not None:
+    in_specs += [pl.BlockSpec((l, d // 2), lambda bi, hi, j: (0, 0))] * 2
+    args += [jnp.asarray(t, jnp.float32).reshape(l, d // 2) for t in rope]
   dtype = q_src.dtype
   if k_splits == 1:
     out_shape = [jax.ShapeDtypeStruct((b, l, h, d), dtype)]
@@ -159,6 +193,7 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
     out_specs = [pl.BlockSpec((None, None, None, l, d), lambda bi, hi, j: (bi, hi, j, 0, 0)),
                  stat_spec, stat_spec]
   kernel = functools.partial(_kernel, num_sets=len(sets), masked=lengths is not None,
+                             rotary=rope is not None,
                              scale=d ** -0.5, max_block=max_block, split_count=k_splits)
   outs = pl.pallas_call(
       kernel, grid=(b, h, k_splits), in_specs=in_specs, out_specs=out_specs,
