@@ -5,8 +5,8 @@
 Why (H100, session 7): in the served loop the kernel's two calls took 13.1 and 3.6 us each
 (300 of each per 10 steps), and the trace cannot say which is which. Rows here: self-attention
 (32 queries, 24 heads, 384 cached prefix keys + the step's 32 own) with its operands as the
-model passes them (q and own k as planes of one rope output, own v a plane of the q|k|v GEMM's)
-and as plain arrays; cross-attention (8 heads, 704 context keys, 641 valid); each against
+model passes them (q and own k unrotated as planes of the q|k norm's output, rotated on chip;
+own v a plane of the q|k|v GEMM's) and as plain rotated arrays; cross-attention (8 heads, 704 context keys, 641 valid); each against
 XLA's attention, over `num_warps` x `num_stages` x the largest key tile x key splits (of the
 prefix for self-attention; its own 32 rows go to the last split). Time per call
 comes from `--chain` dependent calls in one program, so host dispatch is not in it; the
@@ -24,7 +24,9 @@ import jax.numpy as jnp
 import tyro
 
 from experiments import benchlog
+from wam_jax import configs
 from wam_jax import decode_attention as da
+from wam_jax import rope
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,21 +63,26 @@ def main(a: Args) -> list[dict]:
   qk_BL2HK, y_BL3HK, kp, vp = r(1, 32, 2, 24, 128), r(1, 32, 3, 24, 128), r(1, 384, 24, 128), \
       r(1, 384, 24, 128)
   qc, kc, vc, n = r(1, 32, 8, 128), r(1, 704, 8, 128), r(1, 704, 8, 128), jnp.array([641])
+  cos, sin = rope.tables(rope.action_positions(configs.get("wam-5b")), 128, 10000.0)
   time_it = lambda fn, *xs: us_per_call(fn, *xs, chain=a.chain, calls=a.calls)
   err = lambda x, y: float(jnp.abs(x.astype(jnp.float32) - y.astype(jnp.float32)).max())
 
-  # Self: q replaces plane 0 of the rope output each call (the chain's dependency).
+  # Self: q replaces plane 0 of the q|k norm output each call (the chain's dependency); XLA
+  # as the XLA loop runs it (rotate q and own k, concatenate, attend).
   def self_xla(q, kp, vp):
-    k = jnp.concatenate([kp, qk_BL2HK[:, :, 1]], 1)
+    q, k_own = (rope.apply(x, cos, sin) for x in (q, qk_BL2HK[:, :, 1]))
+    k = jnp.concatenate([kp, k_own], 1)
     v = jnp.concatenate([vp, y_BL3HK[:, :, 2]], 1)
     return jax.nn.dot_product_attention(q, k, v, implementation="xla")
 
-  def self_kernel(planes, **kw):  # q0 is plane 0 of the rope output, as in the loop
+  def self_kernel(planes, **kw):  # q0 is plane 0 of the norm output, as in the loop
     def fn(q, kp, vp):
       if planes:
         qk = qk_BL2HK.at[:, :, 0].set(q)
-        return da.attend((qk, 0), kp, vp, extra_kv=((qk, 1), (y_BL3HK, 2)), **kw)
-      return da.attend(q, kp, vp, extra_kv=(qk_BL2HK[:, :, 1], y_BL3HK[:, :, 2]), **kw)
+        return da.attend((qk, 0), kp, vp, extra_kv=((qk, 1), (y_BL3HK, 2)), rope=(cos, sin),
+                         **kw)
+      q, k_own = (rope.apply(x, cos, sin) for x in (q, qk_BL2HK[:, :, 1]))
+      return da.attend(q, kp, vp, extra_kv=(k_own, y_BL3HK[:, :, 2]), **kw)
     return fn
 
   cross_xla = lambda q, k, v, n: jax.nn.dot_product_attention(
