@@ -57,7 +57,7 @@ def pct(xs, q):
 
 
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "instruction", "loop_impl", "impl",
-                "kernel", "xla_*")
+                "kernel", "splits", "max_block", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -79,6 +79,10 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["attention_impl"] = value
     elif key == "kernel":
       overrides["attention_kernel"] = value
+    elif key == "splits":  # the Pallas loop kernel's key splits: "self,cross"
+      overrides["decode_splits"] = tuple(int(v) for v in value.split(","))
+    elif key == "max_block":
+      overrides["decode_max_block"] = int(value)
     else:
       raise ValueError(f"unknown variant key {key!r} in {text!r} ({', '.join(VARIANT_KEYS)})")
   return overrides, layout, options

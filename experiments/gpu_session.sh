@@ -17,21 +17,18 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
 python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
 # Variants are the script's arguments. By default, in order of what they can decide: the
-# serving layout with XLA attention in the loop (session 7, H100: plan 36.6 ms); the same with
-# the Pallas decode kernel (522 kernels a step, not 732; fixed-cache loop -1.9 ms, but +0.9
-# ms on a fresh cache); the Pallas loop without command buffers (if its fresh-cache cost is
-# command-buffer updates for the cache addresses, it goes); CUDA graphs over the while loop;
-# cuBLAS instead of Triton split-K GEMMs; XLA's dense attention in the prefill (236
-# cuDNN/cuBLAS custom calls left 6.7 ms idle in a 16 ms prefill); the rolled baseline; no
-# command buffers at all.
+# serving layout with XLA attention in the loop (session 7, H100: plan 36.6 ms); the Pallas
+# decode kernel, now with the rope on chip (492 kernels a step, XLA's loop 732); the same
+# with key splits (24 self / 8 cross heads leave most SMs idle: 144 / 88 programs, and 72 /
+# 32 with 128-key tiles); the Pallas loop without command buffers (if its fresh-cache cost,
+# +3.1 ms, is command-buffer updates for the cache addresses, it goes); cuDNN with the dense
+# mask in the prefill (one attention call, none of the per-group slices and transposes);
+# cuBLAS instead of Triton split-K GEMMs; the rolled baseline.
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
-  CB="xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
-  CB1="$CB xla_gpu_graph_min_graph_size=1"
   P="serve=1 instruction=1 loop_impl=pallas"
-  set -- "$B" "$P" "$P xla_gpu_enable_command_buffer=" "$B $CB1" \
-    "$B xla_gpu_enable_triton_gemm=false" "$B impl=xla kernel=dense" "" \
-    "$B xla_gpu_enable_command_buffer="
+  set -- "$B" "$P" "$P splits=6,11" "$P splits=3,4 max_block=128" \
+    "$P xla_gpu_enable_command_buffer=" "$B kernel=dense" "$B xla_gpu_enable_triton_gemm=false" ""
 fi
 # The loop's two attention shapes alone, kernel settings vs XLA (~1-2 min; DECODE=0 skips):
 # in the served loop the Pallas kernel's calls took 13.1 and 3.6 us and the trace cannot say

@@ -55,6 +55,8 @@ def test_variant_parsing():
       {"action_attention_impl": "xla"}, {"serve": True, "fuse": False, "instruction": True})
   assert bench_infer.parse_variant("impl=xla kernel=dense")[0] == {
       "attention_impl": "xla", "attention_kernel": "dense"}
+  assert bench_infer.parse_variant("loop_impl=pallas splits=6,11 max_block=128")[0] == {
+      "action_attention_impl": "pallas", "decode_splits": (6, 11), "decode_max_block": 128}
   with pytest.raises(ValueError, match="unknown variant key"):
     bench_infer.parse_variant("unrol=3")
 

@@ -107,14 +107,16 @@ def test_action_loop_with_pallas_attention_equals_xla():
   randomize_heads(model)
   obs = observation(example_batch(base, 2, seed=1))
   actions = {}
-  for impl in ("xla", "pallas"):
-    model.config = dataclasses.replace(base, action_attention_impl=impl)
+  for impl, splits in (("xla", (1, 1)), ("pallas", (1, 1)), ("pallas", (2, 1))):
+    model.config = dataclasses.replace(base, action_attention_impl=impl, decode_splits=splits)
     attention._FALLBACKS.clear()
     planner = inference.Planner(model, 4)
-    actions[impl] = planner.plan(obs, jax.random.key(2))
+    actions[impl, splits] = planner.plan(obs, jax.random.key(2))
     assert not attention._FALLBACKS, attention._FALLBACKS  # every loop call took the kernel
-  assert float(jnp.abs(actions["xla"]).max()) > 0.5
-  np.testing.assert_allclose(actions["pallas"], actions["xla"], rtol=1e-4, atol=1e-4)
+  xla = actions.pop(("xla", (1, 1)))
+  assert float(jnp.abs(xla).max()) > 0.5
+  for out in actions.values():  # unsplit, and the cached prefix in two splits
+    np.testing.assert_allclose(out, xla, rtol=1e-4, atol=1e-4)
 
 
 def test_pallas_action_loop_carries_no_kv_slots():

@@ -103,32 +103,37 @@ def _fallback(q_BLHK, k_BSHK, mask, why) -> str:
   return "xla"
 
 
-def _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B=None, extra_kv=None, mask=None, rope=None):
+def _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B=None, extra_kv=None, mask=None, rope=None,
+            options=None):
   """The decode kernel's output — the Triton kernel where the program runs on CUDA,
-  interpreted elsewhere (CPU tests) — or None where it rejects the inputs (reported once)."""
+  interpreted elsewhere (CPU tests) — or None where it rejects the inputs (reported once).
+  `options`: `decode_attention.attend`'s kernel settings (k_splits, max_block, ...)."""
+  options = dict(options or {})
   extra_k = () if extra_kv is None else (extra_kv[0],)
   why = "a dense mask" if mask is not None else decode_attention.supports(
-      q_BLHK, k_BSHK, *extra_k, rope=rope is not None)
+      q_BLHK, k_BSHK, *extra_k, k_splits=options.get("k_splits", 1), rope=rope is not None)
   if why:
     _fallback(decode_attention.unplane(q_BLHK), decode_attention.unplane(k_BSHK), mask,
               f"Pallas: {why}")
     return None
   run = lambda interpret: decode_attention.attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B,
-                                                  extra_kv, rope=rope, interpret=interpret)
+                                                  extra_kv, rope=rope, interpret=interpret,
+                                                  **options)
   return jax.lax.platform_dependent(cuda=lambda: run(False), default=lambda: run(True))
 
 
 def sdpa(q_BLHK, k_BSHK, v_BSHK, mask=None, implementation: str | None = None,
-         kv_lengths_B=None):
+         kv_lengths_B=None, decode=None):
   """`jax.nn.dot_product_attention`, or the Pallas decode kernel for "pallas" (inference).
 
   "cudnn" and "pallas" fall back to XLA for shapes they reject. The rejection happens at
   trace time (odd sequence lengths for cuDNN, a mask or non-power-of-two tiles for Pallas),
   so the fallback costs nothing at run time; each rejected shape is reported once.
+  `decode`: the Pallas kernel's settings (`decode_attention.attend` keywords).
   """
   kwargs = dict(mask=mask, key_value_seq_lengths=kv_lengths_B)
   if implementation == "pallas":
-    out = _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B, mask=mask)
+    out = _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B, mask=mask, options=decode)
     if out is not None:
       return out
     implementation = "xla"
@@ -164,7 +169,8 @@ def directed_attention(q_BLHK: jax.Array, k_BSHK: jax.Array, v_BSHK: jax.Array,
   return outs[0] if len(outs) == 1 else jnp.concatenate(outs, axis=1)
 
 
-def cached_attention(q_BLHK, prefix_kv, own_kv, implementation: str | None = None, rope=None):
+def cached_attention(q_BLHK, prefix_kv, own_kv, implementation: str | None = None, rope=None,
+                     decode=None):
   """Queries that may attend to every cached prefix key and to their own keys (the action
   rows of the action loop: ALLOWED[ACTION] covers the whole prefill layout). "pallas" reads
   both key sets where they lie — q and the own K/V may be `decode_attention.plane`s of the
@@ -173,7 +179,7 @@ def cached_attention(q_BLHK, prefix_kv, own_kv, implementation: str | None = Non
   `rope` = (cos, sin) of the query tokens: q and the own keys are given unrotated (the
   cached keys rotated), and are rotated here — by the kernel, on chip, for "pallas"."""
   if implementation == "pallas":
-    out = _pallas(q_BLHK, *prefix_kv, extra_kv=own_kv, rope=rope)
+    out = _pallas(q_BLHK, *prefix_kv, extra_kv=own_kv, rope=rope, options=decode)
     if out is not None:
       return out
     implementation = "xla"
@@ -185,14 +191,15 @@ def cached_attention(q_BLHK, prefix_kv, own_kv, implementation: str | None = Non
               implementation=implementation)
 
 
-def cross_attention(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B, implementation: str | None = None):
+def cross_attention(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B, implementation: str | None = None,
+                    decode=None):
   """Attention to a context whose first `kv_lengths_B` tokens are real (the rest padding).
 
   Contexts are laid out valid-first, so a length replaces a mask: cuDNN's padding-mask path,
   no [B, 1, L, S] tensor (cuDNN rejects a key mask broadcast over queries).
   """
   return sdpa(q_BLHK, k_BSHK, v_BSHK, implementation=implementation,
-              kv_lengths_B=kv_lengths_B.astype(jnp.int32))
+              kv_lengths_B=kv_lengths_B.astype(jnp.int32), decode=decode)
 
 
 def training_layout(tokens_per_frame: int, num_future: int, horizon: int) -> Layout:

@@ -131,11 +131,13 @@ class DiTBlock(nnx.Module):
   def context_kv(self, ctx_BCD: jax.Array) -> tuple[jax.Array, jax.Array]:
     return self.cross_attn.key_value(ctx_BCD)
 
-  def finish(self, x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_len, implementation=None):
-    """Everything after the self-attention core: o-proj, cross-attention, FFN."""
+  def finish(self, x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_len, implementation=None,
+             decode=None):
+    """Everything after the self-attention core: o-proj, cross-attention, FFN (`decode`: the
+    Pallas cross-attention's kernel settings)."""
     x = x_BLD + layers.gate(self.self_attn.out(o_BLHK), mod[2])
     q = self.cross_attn.query(self.norm3(x))
-    c = attention.cross_attention(q, ctx_k, ctx_v, ctx_len, implementation)
+    c = attention.cross_attention(q, ctx_k, ctx_v, ctx_len, implementation, decode)
     x = x + self.cross_attn.out(c).astype(jnp.float32)
     h = self.ffn.fc1(layers.adaln(x, mod[3], mod[4], self.eps))
     h = axes.constrain(layers.gelu_tanh(h), (axes.BATCH, axes.SEQ, axes.MLP))
@@ -219,6 +221,7 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
     qk, v_src = block.qk_v(x_a, mod)
     prefix = tuple(x.astype(qk.dtype) for x in slots_kv)
     o = attention.cached_attention((qk, 0), prefix, ((qk, 1), v_src), impl,
-                                   rope=(action.cos, action.sin))
-  x_a = block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl)
+                                   rope=(action.cos, action.sin), decode=cfg.decode_kernel(0))
+  x_a = block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
+                     cfg.decode_kernel(1))
   return x_a, slots_kv

@@ -73,6 +73,11 @@ class ModelConfig:
   # attention made 10 steps 2.7 ms faster). "pallas": one kernel per attention
   # (`wam_jax.decode_attention`), no K/V slots. None: the same as `attention_impl`.
   action_attention_impl: str | None = None
+  # The Pallas kernel's key splits (self-attention's cached prefix, cross-attention's
+  # context) and largest key tile: at batch 1 a (head) program per SM leaves most of an
+  # H100's 132 idle (24 self, 8 cross heads); splits are merged by one XLA fusion.
+  decode_splits: tuple[int, int] = (1, 1)
+  decode_max_block: int = 64
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
@@ -94,6 +99,8 @@ class ModelConfig:
     if self.action_attention_impl not in (None, "xla", "cudnn", "pallas"):
       raise ValueError(f"{self.name}: action_attention_impl={self.action_attention_impl!r} "
                        "(None, 'xla', 'cudnn' or 'pallas')")
+    if len(self.decode_splits) != 2 or min(self.decode_splits) < 1:
+      raise ValueError(f"{self.name}: decode_splits={self.decode_splits} (self, cross), each >= 1")
     for field in ("align_source_block", "align_target_block", "student_block"):
       if not 1 <= getattr(self, field) <= self.num_layers:
         raise ValueError(f"{self.name}: {field}={getattr(self, field)} outside 1..{self.num_layers}")
@@ -129,6 +136,11 @@ class ModelConfig:
   def num_video_frames(self) -> int:
     """A, R, C, Delta and the future slices, each one latent frame of tokens."""
     return 4 + self.num_future
+
+  def decode_kernel(self, which: int) -> dict:
+    """`decode_attention.attend` settings of the action loop's self- (0) or cross- (1)
+    attention."""
+    return {"k_splits": self.decode_splits[which], "max_block": self.decode_max_block}
 
   @property
   def action_kv_slots(self) -> bool:
