@@ -117,7 +117,12 @@ def test_action_loop_writes_its_kv_slots_in_place(tiny_cfg, served, tiny_batch):
 
 
 def test_instruction_cache_equals_a_full_prefill(tiny_model, served, tiny_batch):
+  """Also the folded proprio K/V: served, the cached-instruction prefill computes the proprio
+  token's K/V from the state through `layers.compose` (no 3072-wide embedding)."""
   obs = observation(tiny_batch)
+  folded = served.blocks[0].video.cross_attn.kv_of_input
+  assert folded is not None and folded.kernel.shape == (tiny_model.config.canonical_dim,
+                                                        2 * tiny_model.config.video_dim)
   for model in (tiny_model, served):
     instruction = inference.instruction(model, obs["t5_embedding"])
     for state_shift in (0.0, 1.0):  # the proprio token of C^v changes; the instruction does not

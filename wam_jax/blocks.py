@@ -44,6 +44,7 @@ class Attention(nnx.Module):
     self.qkv: layers.FusedLinear | None = nnx.data(None)  # set by fuse_qkv
     self.norm_qk: layers.RMSNormPair | None = nnx.data(None)  # set by fuse_qkv
     self.kv: layers.FusedLinear | None = nnx.data(None)  # set by fuse_kv
+    self.kv_of_input: layers.Linear | None = nnx.data(None)  # set by fold_input
     self.head_dim = head_dim
 
   def fuse_qkv(self):
@@ -54,6 +55,16 @@ class Attention(nnx.Module):
   def fuse_kv(self):
     """Cross-attention: k and v of the context as one GEMM (q reads other tokens)."""
     self.kv, self.k, self.v = layers.FusedLinear([self.k, self.v]), None, None
+
+  def fold_input(self, embed: layers.Linear):
+    """k|v of `embed`'s output straight from its input (`layers.compose`; after fuse_kv)."""
+    self.kv_of_input = layers.compose(embed, self.kv)
+
+  def key_value_of_input(self, x_BLE: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`key_value(embed(x))` through the folded projection (`fold_input`)."""
+    y = self.kv_of_input(x_BLE)
+    inner = self.kv.sizes[0]
+    return self._heads(self.norm_k(y[..., :inner])), self._heads(y[..., inner:])
 
   def _heads(self, x_BLI: jax.Array) -> jax.Array:
     b, l, _ = x_BLI.shape

@@ -81,6 +81,28 @@ class FusedLinear(nnx.Module):
     return tuple(y[..., a:b] for a, b in zip(edges[:-1], edges[1:]))
 
 
+def compose(first: Linear, second: Linear | FusedLinear) -> Linear:
+  """`second(first(x))` as one Linear: weight W1 W2 and bias b1 W2 + b2, formed once in
+  fp32, in `second`'s compute dtype (`second` may carry a leading layer axis). Exact in real
+  arithmetic; in floats it drops the rounding of first's output to the compute dtype. For a
+  narrow input feeding wide projections: the proprio token is an 80 -> 3072 embedding of the
+  state, and its cross-attention K/V read a 3072 x 6144 weight per layer for one token."""
+  w1, w2 = (l.kernel[...].astype(jnp.float32) for l in (first, second))
+  bias = jnp.zeros(w2.shape[:-2] + w2.shape[-1:], jnp.float32)
+  if first.bias is not None:
+    bias = bias + jnp.einsum("o,...oj->...j", first.bias[...].astype(jnp.float32), w2)
+  if second.bias is not None:
+    bias = bias + second.bias[...].astype(jnp.float32)
+  dtype = jnp.dtype(second.dtype)
+  logical = second.kernel.get_metadata().get("logical")
+  meta = {} if logical is None else {"logical": (*logical[:-2], None, logical[-1])}
+  out = Linear(w1.shape[0], w2.shape[-1], (None, None), rngs=nnx.Rngs(0), dtype=second.dtype)
+  out.kernel = nnx.Param(jnp.einsum("io,...oj->...ij", w1, w2).astype(dtype), **meta)
+  out.bias = nnx.Param(bias.astype(dtype), **({} if logical is None else
+                                               {"logical": (*logical[:-2], logical[-1])}))
+  return out
+
+
 def layer_norm(x: jax.Array, eps: float) -> jax.Array:
   """LayerNorm without affine, in fp32."""
   x = x.astype(jnp.float32)

@@ -289,7 +289,9 @@ class WorldActionModel(nnx.Module):
       if text_kv is None:
         ctx_kv = blk.video.context_kv(video.ctx)
       else:
-        pk, pv = blk.video.context_kv(proprio)
+        attn = blk.video.cross_attn
+        pk, pv = (attn.key_value(proprio) if attn.kv_of_input is None else
+                  attn.key_value_of_input(obs["state"][:, None]))
         pad = lambda t5, x: _pad_context(jnp.concatenate([t5, x.astype(t5.dtype)], 1), cfg.video_ctx_len)
         ctx_kv = (pad(text_kv[0], pk), pad(text_kv[1], pv))
       xv, kv = blocks.video_block(blk.video, xv, video, ctx_kv, layout, cfg)

@@ -13,7 +13,9 @@ call reads every weight once, and on a GPU both choices cost it time (H100, wam-
 `prepare` returns a new model whose `blocks` is an `nnx.List` of per-layer blocks (every
 weight and every cache entry its own buffer, read in place even inside a rolled loop), with
 self-attention q|k|v and cross-attention k|v fused, and matmul weights cast to the compute
-dtype (norms and modulation tables stay fp32). Outputs equal the training layout's up to
+dtype (norms and modulation tables stay fp32). The proprio token's video cross-attention
+K/V come straight from the 80-dim state (`layers.compose` of its embedding and the k|v
+projection): 30 x 1 MB of weights read per prefill instead of 30 x 37.7 MB. Outputs equal the training layout's up to
 float rounding. It is for `inference.prefill` / `sample_actions` only: train, checkpoint and
 export the original.
 """
@@ -46,6 +48,7 @@ def prepare(model: WorldActionModel, *, fuse: bool = True, unstack: bool = True,
     for _, module in list(nnx.iter_modules(served.blocks)):
       if isinstance(module, blocks.DiTBlock):
         module.fuse()
+    served.blocks.video.cross_attn.fold_input(served.video_state)
   if unstack:
     block_def, block_state = nnx.split(served.blocks)
     served.blocks = nnx.List([nnx.merge(block_def, jax.tree.map(lambda a, i=i: a[i], block_state))
