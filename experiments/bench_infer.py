@@ -56,13 +56,14 @@ def pct(xs, q):
   return round(1e3 * float(np.percentile(xs, q)), 2)
 
 
-VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "instruction", "loop_impl", "impl",
-                "kernel", "splits", "max_block", "xla_*")
+VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "loop_impl",
+                "impl", "kernel", "splits", "max_block", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
   """"serve=1 unroll=30 xla_flag=v" -> (config overrides, layout options, compiler options)."""
-  overrides, layout, options = {}, {"serve": False, "fuse": True, "instruction": False}, {}
+  overrides, layout, options = {}, {"serve": False, "fuse": True, "unstack": True,
+                                    "instruction": False}, {}
   for item in text.split():
     key, _, value = item.partition("=")
     if key.startswith("xla_"):
@@ -71,7 +72,7 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["inference_unroll"] = int(value)
     elif key == "flow_unroll":
       overrides["flow_unroll"] = bool(int(value))
-    elif key in ("serve", "fuse", "instruction"):
+    elif key in ("serve", "fuse", "unstack", "instruction"):
       layout[key] = bool(int(value))
     elif key == "loop_impl":
       overrides["action_attention_impl"] = value
@@ -94,7 +95,7 @@ def build_variant(cfg, params, overrides: dict, layout: dict, steps: int, option
   model = nnx.merge(nnx.split(nnx.eval_shape(lambda: WorldActionModel(vcfg, rngs=nnx.Rngs(0))))[0],
                     params)
   if layout["serve"]:
-    model = serving.prepare(model, fuse=layout["fuse"])
+    model = serving.prepare(model, fuse=layout["fuse"], unstack=layout["unstack"])
   make = lambda n: inference.Planner(model, n, prepare=False, compiler_options=options or None)
   return vcfg, make(steps), make(1)
 

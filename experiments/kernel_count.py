@@ -107,13 +107,17 @@ def count_program(compiled, top: int = 40) -> dict:
   return row
 
 
-def abstract_planner(cfg, steps: int, options: dict) -> inference.Planner:
-  """The serving Planner over abstract bf16 weights (as `bench_infer` builds them)."""
+def abstract_planner(cfg, steps: int, options: dict, layout: dict | None = None
+                     ) -> inference.Planner:
+  """The serving Planner over abstract bf16 weights (as `bench_infer` builds them; `layout`:
+  its `fuse` / `unstack` options)."""
+  layout = layout or {}
   def build():
     model = WorldActionModel(cfg, rngs=nnx.Rngs(0))
     graphdef, state = nnx.split(model)
     return serving.prepare(nnx.merge(graphdef, jax.tree.map(lambda p: p.astype(jnp.bfloat16),
-                                                             state)))
+                                                             state)),
+                           fuse=layout.get("fuse", True), unstack=layout.get("unstack", True))
   return inference.Planner(nnx.eval_shape(build), steps, prepare=False,
                            compiler_options=options or None)
 
@@ -128,8 +132,8 @@ def main(a: Args) -> list[dict]:
   n0 = on_gpu(jax.ShapeDtypeStruct((), jnp.int32))
   rows = []
   for variant in a.variants:
-    overrides, _, options = bench_infer.parse_variant(variant)
-    planner = abstract_planner(dataclasses.replace(cfg, **overrides), a.steps, options)
+    overrides, layout, options = bench_infer.parse_variant(variant)
+    planner = abstract_planner(dataclasses.replace(cfg, **overrides), a.steps, options, layout)
     w = [on_gpu(x) for x in planner.leaves]
     ins = jax.tree.map(on_gpu, jax.eval_shape(planner._instruction, planner.leaves,
                                               obs["t5_embedding"]))

@@ -50,9 +50,11 @@ def test_bench_scripts_run_on_tiny(tmp_path):
 def test_variant_parsing():
   assert bench_infer.parse_variant("unroll=30 flow_unroll=1 xla_gpu_graph_min_graph_size=1") == (
       {"inference_unroll": 30, "flow_unroll": True},
-      {"serve": False, "fuse": True, "instruction": False}, {"xla_gpu_graph_min_graph_size": "1"})
+      {"serve": False, "fuse": True, "unstack": True, "instruction": False},
+      {"xla_gpu_graph_min_graph_size": "1"})
   assert bench_infer.parse_variant("serve=1 fuse=0 instruction=1 loop_impl=xla")[:2] == (
-      {"action_attention_impl": "xla"}, {"serve": True, "fuse": False, "instruction": True})
+      {"action_attention_impl": "xla"},
+      {"serve": True, "fuse": False, "unstack": True, "instruction": True})
   assert bench_infer.parse_variant("impl=xla kernel=dense")[0] == {
       "attention_impl": "xla", "attention_kernel": "dense"}
   assert bench_infer.parse_variant("loop_impl=pallas splits=6,11 max_block=128")[0] == {
