@@ -16,7 +16,7 @@ import os
 import numpy as np
 from flax import nnx
 
-from wam_jax import param_io, serving, wan_weights
+from wam_jax import configs, param_io, serving, wan_weights
 from wam_jax.configs import ModelConfig
 
 
@@ -90,7 +90,7 @@ def load_config(out_dir: str) -> ModelConfig:
   with open(os.path.join(out_dir, "config.json")) as f:
     fields = json.load(f)
   known = {f.name for f in dataclasses.fields(ModelConfig)}
-  return ModelConfig(**{k: v for k, v in fields.items() if k in known})
+  return ModelConfig(**configs.json_tuples({k: v for k, v in fields.items() if k in known}))
 
 
 def load_torch(out_dir: str):

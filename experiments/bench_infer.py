@@ -167,6 +167,12 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
   return res
 
 
+def full_context(obs: dict) -> dict:
+  """Every VLM token valid: the worst case for the Pallas cross-attention, which reads only
+  the valid keys (the example batches draw 11 and 612 of 640; XLA reads all 704 either way)."""
+  return dict(obs, vlm_mask=np.ones_like(obs["vlm_mask"]))
+
+
 def random_heads(model: WorldActionModel) -> WorldActionModel:
   """Wan zero-initialises its output heads; timing and agreement checks want real outputs."""
   for i, head in enumerate((model.head, model.delta_head, model.action_head)):
@@ -179,8 +185,9 @@ def main(a: Args) -> list[dict]:
   cfg = configs.get(a.preset, attention_kernel=a.kernel, attention_impl=a.impl, remat="none")
   params = nnx.split(nnx.jit(lambda: random_heads(WorldActionModel(cfg, rngs=nnx.Rngs(0))))())[1]
   params = jax.tree.map(lambda p: p.astype(jnp.bfloat16), params)
-  obs_pair = tuple(jax.tree.map(jnp.asarray, observation(example_batch(cfg, 1, seed=s)))
-                   for s in (0, 1))
+  obs_pair = tuple(
+      jax.tree.map(jnp.asarray, full_context(observation(example_batch(cfg, 1, seed=s))))
+      for s in (0, 1))
   rows, reference = [], None
   for variant in a.variants:
     try:

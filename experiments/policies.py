@@ -37,7 +37,7 @@ def load_checkpoint(workdir: str, step: int | None = None):
     raise FileNotFoundError(f"no checkpoint in {workdir}/checkpoints")
   meta = ckpt.read_meta(step)
   from experiments import train as train_entry  # the recorded Experiment, rebuilt
-  cfg = configs.ModelConfig(**train_entry.json_tuples(meta["config"]["model"]))
+  cfg = configs.ModelConfig(**configs.json_tuples(meta["config"]["model"]))
   optim = train_entry.experiment_from_json(meta["config"]["experiment"]).optim
   target = jax.eval_shape(lambda: train.create_train_state(
       WorldActionModel(cfg, rngs=nnx.Rngs(0)), optim))

@@ -111,8 +111,14 @@ def summarize(path: str, calls: int = 1, top: int = 10, hlo_text: str | None = N
   for e in events:
     if e.get("ph") == "X" and e.get("pid") not in device_pids:
       host[kernel_family(e["name"])].append(e.get("dur", 0.0))
+  updates = sum(1 for e in events if e.get("ph") == "X" and e.get("pid") not in device_pids
+                and e.get("name", "").startswith("command_buffer::update"))
   return {
       "device_events": len(kernels) // calls,
+      # CUDA-graph re-recordings per call (host TraceMe events; only where command buffers run
+      # under the profiler: `xla_enable_command_buffers_during_profiling`, else XLA runs the
+      # thunks op by op while tracing).
+      "command_buffer_updates": round(updates / calls, 1),
       "long_gaps": long_gaps(kernels, shapes),
       "busy_ms": round(_union_us(spans) / calls / 1e3, 3),
       "span_ms": round(span / calls / 1e3, 3),

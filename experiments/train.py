@@ -188,15 +188,11 @@ def held_out_open_loop(exp: Experiment, model: WorldActionModel, it: pipeline.Da
   return dict(open_loop.errors(chunk, a, m), **{"eval/action_rms": rms})
 
 
-def json_tuples(d: dict) -> dict:
-  """A config dict read back from JSON, its lists turned back into the dataclass's tuples."""
-  return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-
-
 def experiment_from_json(d: dict) -> Experiment:
   """The Experiment a checkpoint's metadata recorded (nested configs rebuilt)."""
-  return Experiment(**dict(json_tuples(d), loss=configs.LossConfig(**json_tuples(d["loss"])),
-                           optim=configs.OptimConfig(**json_tuples(d["optim"]))))
+  tuples = configs.json_tuples
+  return Experiment(**dict(tuples(d), loss=configs.LossConfig(**tuples(d["loss"])),
+                           optim=configs.OptimConfig(**tuples(d["optim"]))))
 
 
 def closed_loop_eval(exp: Experiment) -> dict[str, float]:

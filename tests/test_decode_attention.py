@@ -72,6 +72,9 @@ def test_rotary_in_kernel_equals_rotating_first(k_splits):
   assert float(jnp.abs(out - attention.cached_attention((qk, 0), (kp, vp), ((qk, 1), vo),
                                                         "xla")).max()) > 1e-2  # rope matters
   assert "one key per query" in decode_attention.supports(q, kp, rope=True)
+  x = jnp.arange(8.0)[None] + 1
+  np.testing.assert_array_equal(x @ decode_attention.pair_swap(8, jnp.float32),
+                                [[-2, 1, -4, 3, -6, 5, -8, 7]])
 
 
 def test_bf16_kernel_stays_within_bf16_tolerance():

@@ -252,6 +252,11 @@ def with_layers(cfg: ModelConfig, layers: int) -> ModelConfig:
                              align_target_block=s(cfg.align_target_block))
 
 
+def json_tuples(d: dict) -> dict:
+  """A config dict read back from JSON, its lists turned back into the dataclass's tuples."""
+  return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
 def get(name: str, **overrides) -> ModelConfig:
   """A named preset, optionally with fields replaced: `get("tiny", attention_kernel="dense")`."""
   if name not in PRESETS:

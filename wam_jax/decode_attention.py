@@ -7,19 +7,22 @@ with a launch gap after it (H100, session 5: ~1.6 us idle per kernel, 7 attentio
 and streams the keys in blocks with an online softmax (flash attention's recurrence), so a
 self- or cross-attention is one launch. 32 queries fill the tensor-core tiles (M >= 16) that
 a single decode query would leave idle; parallelism is batch x heads (24 self, 8 cross) and,
-when `k_splits` > 1, splits of the first key set (later sets go to the last split) merged by
-one XLA fusion.
+when `k_splits` > 1, splits of the first key set (later sets go to the last split) merged in
+XLA (H100, session 8: 6 splits of the self-attention's 384 cached keys took it from 25 to 10 us
+a call, with the rotation then done by strided loads).
 
 The keys may come as two sets read where they lie — the cached prefix and the step's own
-rows — so the action loop writes no K/V into a joint buffer (2 kernels per layer and step).
-Inference only (no backward). Letters: B batch, L queries, S keys, H heads, K head dim,
-J key splits.
+rows — so the action loop writes no K/V into a joint buffer (2 kernels per layer and step);
+q and the own keys may arrive unrotated and are rotated on chip (`rope`: one kernel per
+layer and step less). Inference only (no backward). Letters: B batch, L queries, S keys,
+H heads, K head dim, J key splits.
 """
 
 from __future__ import annotations
 
 import functools
 
+import numpy as np
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
@@ -61,7 +64,7 @@ def supports(q_BLHK, *k_BSHK, k_splits: int = 1, rope: bool = False) -> str | No
   (callers fall back to XLA)."""
   _, l, h, d = _shape(q_BLHK)
   pow2 = lambda n: n >= 16 and n & (n - 1) == 0
-  if not (pow2(l) and pow2(d if not rope else d // 2)):
+  if not (pow2(l) and pow2(d)):
     return f"queries {l} and head dim {d} must be powers of two >= 16 (Triton tiles)"
   if rope and (len(k_BSHK) < 2 or _shape(k_BSHK[-1])[1] != l):
     return "rotary keys must be a last key set of one key per query"
@@ -74,31 +77,45 @@ def supports(q_BLHK, *k_BSHK, k_splits: int = 1, rope: bool = False) -> str | No
   return None
 
 
-def _rotate(even, odd, cos, sin):
-  """Rotate channel pairs (2i, 2i+1) given as their even and odd halves (`rope.apply`'s
-  products and sums), in fp32, back in the operands' dtype."""
-  e, o = even.astype(jnp.float32), odd.astype(jnp.float32)
-  return (e * cos - o * sin).astype(even.dtype), (o * cos + e * sin).astype(even.dtype)
+def pair_swap(d: int, dtype=jnp.bfloat16) -> jax.Array:
+  """[d, d] with x @ P = (-x_1, x_0, -x_3, x_2, ...): the rotation's partner channels as one
+  small MMA (each output one input times +-1, exact in any float type) — no strided loads
+  (which halved the kernel's speed on an H100) and no interleaving on chip."""
+  i, j = np.arange(d)[:, None], np.arange(d)[None, :]
+  return jnp.asarray(np.where((i % 2 == 0) & (j == i + 1), 1.0,
+                              np.where((i % 2 == 1) & (j == i - 1), -1.0, 0.0)), dtype)
+
+
+def _per_pair(t, l: int, d: int):
+  """A cos or sin table [L, K/2] repeated per channel pair, [L, K], fp32 (host tables stay
+  numpy: constants of the program, not a kernel per call)."""
+  xp = np if isinstance(t, np.ndarray) else jnp
+  return xp.repeat(xp.asarray(t, np.float32).reshape(l, d // 2), 2, axis=1)
+
+
+def _rotate(x_LK, swap_KK, cos_LK, sin_LK):
+  """`rope.apply` on a tile: x * cos + swap(x) * sin per channel (tables repeated per pair),
+  in fp32, back in x's dtype."""
+  fp32 = x_LK.dtype == jnp.float32  # fp32 tiles: no TF32 rounding of the partners
+  partner = jnp.dot(x_LK, swap_KK, preferred_element_type=jnp.float32,
+                    precision=jax.lax.Precision.HIGHEST if fp32 else None)
+  return (x_LK.astype(jnp.float32) * cos_LK + partner * sin_LK).astype(x_LK.dtype)
 
 
 def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count):
   """One (batch, head, key split) program: online softmax over its keys, set by set.
 
-  `rotary`: q and the last set's keys (one per query) arrive unrotated with the queries'
-  cos/sin tables, and are rotated here, as even and odd channel halves read by strided
-  loads; logits are then the sum of the two halves' products (no interleaving on chip)."""
+  `rotary`: q and the last set's keys (one per query) arrive unrotated, with the queries'
+  cos/sin tables repeated per channel pair and the pair-swap matrix, and are rotated here."""
   q_ref, kv_refs = refs[0], refs[1:1 + 2 * num_sets]
   rest = list(refs[1 + 2 * num_sets:])
   len_ref = rest.pop(0) if masked else None
-  cos_ref, sin_ref = (rest.pop(0), rest.pop(0)) if rotary else (None, None)
+  cos_ref, sin_ref, swap_ref = (rest.pop(0), rest.pop(0), rest.pop(0)) if rotary else [None] * 3
   o_ref, *stat_refs = rest
   l, d = q_ref.shape
+  q_LK = q_ref[...]
   if rotary:
-    half = lambda ref, rows, g: ref[rows, pl.ds(g, d // 2, stride=2)]
-    q_parts = _rotate(half(q_ref, slice(None), 0), half(q_ref, slice(None), 1), cos_ref[...],
-                      sin_ref[...])
-  else:
-    q_parts = (q_ref[...],)
+    q_LK = _rotate(q_LK, swap_ref[...], cos_ref[...], sin_ref[...])
   carry = (jnp.zeros((l, d), jnp.float32), jnp.full((l,), _NEG, jnp.float32),
            jnp.zeros((l,), jnp.float32))
   split = pl.program_id(2)
@@ -112,14 +129,10 @@ def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count):
     def body(i, carry):  # traced within this iteration: no late-binding closure
       o_LK, m_L, s_L = carry
       rows = pl.ds(i * block, block)
-      if rotary:
-        k_parts = (half(k_ref, rows, 0), half(k_ref, rows, 1))
-        if own:
-          k_parts = _rotate(*k_parts, cos_ref[rows, :], sin_ref[rows, :])
-      else:
-        k_parts = (k_ref[rows, :],)
-      logits_LS = sum(jnp.einsum("lk,sk->ls", qp, kp, preferred_element_type=jnp.float32)
-                      for qp, kp in zip(q_parts, k_parts)) * scale
+      k_SK = k_ref[rows, :]
+      if own:
+        k_SK = _rotate(k_SK, swap_ref[...], cos_ref[rows, :], sin_ref[rows, :])
+      logits_LS = jnp.einsum("lk,sk->ls", q_LK, k_SK, preferred_element_type=jnp.float32) * scale
       if len_ref is not None:
         key_S = start + i * block + jnp.arange(block)
         logits_LS = jnp.where((key_S < stop)[None, :], logits_LS, _NEG)
@@ -180,8 +193,9 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
     in_specs.append(pl.BlockSpec((None,), lambda bi, hi, j: (bi,)))
     args.append(lengths)
   if rope is not None:
-    in_specs += [pl.BlockSpec((l, d // 2), lambda bi, hi, j: (0, 0))] * 2
-    args += [jnp.asarray(t, jnp.float32).reshape(l, d // 2) for t in rope]
+    in_specs += [pl.BlockSpec((l, d), lambda bi, hi, j: (0, 0))] * 2 + [
+        pl.BlockSpec((d, d), lambda bi, hi, j: (0, 0))]
+    args += [_per_pair(t, l, d) for t in rope] + [pair_swap(d, q_src.dtype)]
   dtype = q_src.dtype
   if k_splits == 1:
     out_shape = [jax.ShapeDtypeStruct((b, l, h, d), dtype)]
