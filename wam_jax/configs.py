@@ -75,7 +75,7 @@ class ModelConfig:
   action_attention_impl: str | None = None
   # The Pallas kernel's key splits (self-attention's cached prefix, cross-attention's
   # context) and largest key tile: at batch 1 a (head) program per SM leaves most of an
-  # H100's 132 idle (24 self, 8 cross heads); splits are merged by one XLA fusion.
+  # H100's 132 idle (24 self, 8 cross heads); splits are merged in XLA (1-2 fusions).
   decode_splits: tuple[int, int] = (1, 1)
   decode_max_block: int = 64
   remat: RematPolicy = "full"
@@ -219,8 +219,10 @@ def _wam_5b_serve() -> ModelConfig:
 
       planner = inference.Planner(WorldActionModel(configs.get("wam-5b-serve"), rngs=...))
 
-  H100 bf16, batch 1: prefill + 10 steps 44.5 ms (the training layout rolled: 71.8 ms), with
-  ~20 s of compile (the earlier unrolled preset: 45.2 ms for ~4 min). Same parameters."""
+  H100 bf16, batch 1: `Planner.plan` (prefill + 10 steps, one call) 35.5 ms, separate
+  prefill and loop calls 39.3 ms (the training layout rolled: 71.8 ms), with ~20 s of compile
+  per program. `action_attention_impl="pallas", decode_splits=(6, 11)` measured 34.7 ms on a
+  mostly short VLM context; the XLA loop's time does not depend on it. Same parameters."""
   return dataclasses.replace(_wam_5b(), name="wam-5b-serve", action_attention_impl="xla")
 
 
