@@ -5,7 +5,10 @@
 
 Kernel events are the complete ("X") events of the device processes (process name holding
 "GPU" or "TPU"). Busy time is the union of kernel intervals, so overlapping streams are not
-counted twice; the gap between busy time and the span is launch/host overhead.
+counted twice; the gap between busy time and the span is launch/host overhead. Caveat: while
+a profiler is active XLA runs command buffers (CUDA graphs) op by op, unless the program was
+compiled with `xla_enable_command_buffers_during_profiling`; the trace is then not of the
+timed program's launches.
 """
 
 from __future__ import annotations
