@@ -111,11 +111,11 @@ def summarize(path: str, calls: int = 1, top: int = 10, hlo_text: str | None = N
     by_family[kernel_family(e["name"], shapes)].append(e.get("dur", 0.0))
   span = max(b for _, b in spans) - min(a for a, _ in spans)
   host: dict[str, list[float]] = collections.defaultdict(list)
+  updates = 0
   for e in events:
     if e.get("ph") == "X" and e.get("pid") not in device_pids:
       host[kernel_family(e["name"])].append(e.get("dur", 0.0))
-  updates = sum(1 for e in events if e.get("ph") == "X" and e.get("pid") not in device_pids
-                and e.get("name", "").startswith("command_buffer::update"))
+      updates += e["name"].startswith("command_buffer::update")
   return {
       "device_events": len(kernels) // calls,
       # CUDA-graph re-recordings per call (host TraceMe events; only where command buffers run

@@ -55,8 +55,8 @@ def test_two_key_sets_equal_attention_over_their_concatenation(k_splits):
 @pytest.mark.parametrize("k_splits", [1, 3])
 def test_rotary_in_kernel_equals_rotating_first(k_splits):
   """q and the own keys unrotated with the queries' tables: the kernel rotates them on chip
-  (strided even/odd halves) and must equal `rope.apply` then attention; the cached keys are
-  taken as already rotated. The XLA fallback of `cached_attention` rotates the same way."""
+  (a pair-swap MMA) and must equal `rope.apply` then attention; the cached keys are taken as
+  already rotated. The XLA fallback of `cached_attention` rotates the same way."""
   q, kp, vp = _qkv(s=96)
   _, ko, vo = _qkv(s=32, seed=1)
   qk = jnp.stack([q, ko], axis=2)

@@ -64,7 +64,7 @@ class Attention(nnx.Module):
     """`key_value(embed(x))` through the folded projection (`fold_input`)."""
     y = self.kv_of_input(x_BLE)
     inner = self.kv.sizes[0]
-    return self._heads(self.norm_k(y[..., :inner])), self._heads(y[..., inner:])
+    return self._key_value_heads(y[..., :inner], y[..., inner:])
 
   def _heads(self, x_BLI: jax.Array) -> jax.Array:
     b, l, _ = x_BLI.shape
@@ -75,7 +75,10 @@ class Attention(nnx.Module):
 
   def key_value(self, x_BLD: jax.Array) -> tuple[jax.Array, jax.Array]:
     k, v = self.kv(x_BLD) if self.kv is not None else (self.k(x_BLD), self.v(x_BLD))
-    return self._heads(self.norm_k(k)), self._heads(v)
+    return self._key_value_heads(k, v)
+
+  def _key_value_heads(self, k_BLI: jax.Array, v_BLI: jax.Array):
+    return self._heads(self.norm_k(k_BLI)), self._heads(v_BLI)
 
   def query_key_value(self, x_BLD: jax.Array, joint: bool = False):
     """Self-attention q, k, v [B, L, H, K], q and k normed.

@@ -15,9 +15,9 @@ weight and every cache entry its own buffer, read in place even inside a rolled 
 self-attention q|k|v and cross-attention k|v fused, and matmul weights cast to the compute
 dtype (norms and modulation tables stay fp32). The proprio token's video cross-attention
 K/V come straight from the 80-dim state (`layers.compose` of its embedding and the k|v
-projection): 30 x 1 MB of weights read per prefill instead of 30 x 37.7 MB. Outputs equal the training layout's up to
-float rounding. It is for `inference.prefill` / `sample_actions` only: train, checkpoint and
-export the original.
+projection): 30 x 1 MB of weights read per prefill instead of 30 x 37.7 MB. Outputs equal
+the training layout's up to float rounding. It is for `inference.prefill` / `sample_actions`
+only: train, checkpoint and export the original.
 """
 
 from __future__ import annotations
