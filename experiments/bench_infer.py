@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 import tempfile
 import time
 
@@ -50,6 +51,7 @@ class Args:
   preset: str = "wam-5b"  # "tiny" for a CPU smoke run
   variants: tuple[str, ...] = ("",)  # e.g. "unroll=30 flow_unroll=1 xla_gpu_graph_min_graph_size=1"
   trace: str | None = None  # profile every variant into this folder
+  keep_traces: str | None = None  # copy each variant's `plan` trace here (with --trace)
 
 
 def pct(xs, q):
@@ -125,15 +127,18 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
     t0 = time.perf_counter(); c = pre_c(w, o, ins); jax.block_until_ready(c)
     t1 = time.perf_counter(); jax.block_until_ready(samp_c(w, c, key(i), None, n0))
     t2 = time.perf_counter(); jax.block_until_ready(one_c(w, c, key(i), None, n0))
-    # The same loop on the first call's cache: the fresh-cache time above minus this one is
-    # what new buffer addresses cost (command buffers updated per call).
+    # The same loop on the first call's cache (the call before used the fresh one, so its
+    # buffer addresses still moved: this isolates the cache's memory state, not addresses).
     t3 = time.perf_counter(); jax.block_until_ready(samp_c(w, cache, key(i), None, n0))
     # Prefill and loop as one program (`Planner.plan`: one dispatch instead of two).
     t4 = time.perf_counter(); jax.block_until_ready(plan_c(w, o, ins, key(i), None, n0))
-    return t1 - t0, t2 - t1, t3 - t2, t4 - t3, time.perf_counter() - t4
+    # Again on the same observation buffers: only the output's (and maybe the temp's)
+    # address can differ from the previous execution, so graphs need few or no updates.
+    t5 = time.perf_counter(); jax.block_until_ready(plan_c(w, o, ins, key(i), None, n0))
+    return t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, time.perf_counter() - t5
 
   times = np.array([call(i) for i in range(a.calls + 5)][5:])
-  t_pre, t_samp, t_one, t_same, t_plan = times.T
+  t_pre, t_samp, t_one, t_same, t_plan, t_replan = times.T
   counts = count_params(vcfg)
   nbytes = {k: 2 * counts[k] for k in ("video_expert", "action_expert")}  # bf16 weights
   pf = flops.prefill_flops(vcfg, instruction_cached=layout["instruction"])
@@ -147,6 +152,7 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
          "per_step_ms": round((pct(t_samp, 50) - pct(t_one, 50)) / max(a.steps - 1, 1), 3),
          "total_ms_p50": pct(t_pre + t_samp, 50), "total_ms_p99": pct(t_pre + t_samp, 99),
          "plan_ms_p50": pct(t_plan, 50), "plan_ms_p99": pct(t_plan, 99),
+         "plan_same_obs_ms_p50": pct(t_replan, 50),
          "floor_prefill_ms": round(1e3 * floor_pre, 2), "floor_step_ms": round(1e3 * floor_step, 3),
          "floor_total_ms": round(1e3 * (floor_pre + a.steps * floor_step), 2),
          "compile_prefill_s": round(c_pre, 1), "compile_loop_s": round(c_samp, 1),
@@ -162,8 +168,14 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
       with jax.profiler.trace(d, create_perfetto_trace=True):
         for _ in range(3):
           jax.block_until_ready(fn())
-      res[f"trace_{name}"] = trace_summary.summarize(trace_summary.find_trace(d), calls=3, top=14,
+      path = trace_summary.find_trace(d)
+      res[f"trace_{name}"] = trace_summary.summarize(path, calls=3, top=14,
                                                      hlo_text=compiled.as_text())
+      if a.keep_traces and name == "plan":  # the raw trace, for a timeline viewer (Perfetto)
+        os.makedirs(a.keep_traces, exist_ok=True)
+        kept = os.path.join(a.keep_traces, f"plan-{len(os.listdir(a.keep_traces))}.json.gz")
+        shutil.copy(path, kept)
+        res["trace_plan_file"] = kept
   return res
 
 

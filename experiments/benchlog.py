@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+import os
 
 import jax
 
 
 def emit(result: dict, out: str | None) -> dict:
   result = dict(result, device=jax.devices()[0].device_kind, jax=jax.__version__)
+  if os.environ.get("XLA_FLAGS"):  # process-wide flags (allocator, update mode) change timings
+    result["xla_flags"] = os.environ["XLA_FLAGS"]
   line = json.dumps(result)
   print(line, flush=True)
   if out:

@@ -17,25 +17,48 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
 python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
 # Variants are the script's arguments. By default, in order of what they can decide
-# (session 8, H100: XLA loop plan 35.5 ms; Pallas with key splits 6,11 and the rotation by
-# strided loads 34.7): the XLA loop; the Pallas loop with splits, its rotation now a pair-swap
-# MMA on contiguous loads (strided loads doubled the self-attention kernel); cross-attention
-# unsplit (its 11 splits cost 2 merge kernels a layer); no command buffers (are ~4 ms a call
-# CUDA-graph updates for new buffer addresses?); the same program traced with graphs on
-# (`command_buffer_updates` per call); cuDNN with the dense mask in the prefill; cuBLAS
-# GEMMs. Contexts are full length (the Pallas cross-attention's worst case).
+# (session 8, H100: XLA loop plan 35.5 ms; Pallas with key splits 6,11 34.7, ~5 ms of each
+# not kernel time): the XLA loop; the Pallas loop with splits (its rotation now a pair-swap
+# MMA); the same traced with graphs on (what the host runs in the ~4 ms stall after each
+# program's first kernels); without command buffers (what graphs save or cost). Contexts
+# are full length (the Pallas cross-attention's worst case).
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$B" "$P" "serve=1 instruction=1 loop_impl=pallas splits=6,1" \
-    "$P xla_gpu_enable_command_buffer=" "$P xla_enable_command_buffers_during_profiling=true" \
-    "$B kernel=dense" "$B xla_gpu_enable_triton_gemm=false"
+  set -- "$B" "$P" "$P xla_enable_command_buffers_during_profiling=true" \
+    "$P xla_gpu_enable_command_buffer="
 fi
+# Command-buffer update modes this XLA accepts (names changed across versions): each keeps
+# graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations
+# to fixed addresses. A process-wide flag (it picks the allocator), so one process a mode.
+modes=$(python - <<'PY' 2>/dev/null
+import jax, jax.numpy as jnp
+for m in ("SKIP_TEMP", "SKIP_PROFILED", "NEVER_UPDATE", "CAPTURE_CMD_NEVER_UPDATE"):
+  try:
+    jax.jit(lambda x: x + 1, compiler_options={"xla_gpu_command_buffer_update_mode": m})(jnp.ones(2))
+    print(m)
+  except Exception:
+    pass
+PY
+)
+modes=$(echo $modes | tr ' ' '\n' | head -n ${MAX_MODES:-2})  # MAX_MODES=0 skips them
+echo "update modes to run: ${modes:-none}"
 # The loop's two attention shapes alone, kernel settings vs XLA (~1.5 min; DECODE=0 skips).
 (( ${DECODE:-1} )) && step 100 python -m experiments.bench_decode_attention --calls 10 \
   --warps 4 --out "$OUT/decode.jsonl"
-step $(( deadline - $(date +%s) - ${DISPATCH:-1} * 90 - 5 )) python -m experiments.bench_infer \
-  --calls ${CALLS:-50} --trace /tmp/trace --out "$OUT/infer.jsonl" --variants "$@"
+# TRACE=1 (default) profiles every variant and keeps each raw `plan` trace in $OUT (at most
+# 8 files come back: keep the traced variants to 4 or fewer).
+trace=(); (( ${TRACE:-1} )) && trace=(--trace /tmp/trace --keep_traces "$OUT")
+nmodes=$(echo $modes | wc -w)
+# Each update mode gets MODE_S seconds over the first two variants, after the main run.
+reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-170} + 5 ))
+step $(( deadline - $(date +%s) - reserve )) python -m experiments.bench_infer \
+  --calls ${CALLS:-40} "${trace[@]}" --out "$OUT/infer.jsonl" --variants "$@"
+for m in $modes; do
+  XLA_FLAGS="--xla_gpu_command_buffer_update_mode=$m" step ${MODE_S:-170} \
+    python -m experiments.bench_infer --calls ${CALLS:-40} --out "$OUT/infer.jsonl" \
+    --variants "${@:1:2}"
+done
 # Host cost per call with the serving layout's 1,357 weight buffers (tiny widths): a no-op
 # over them costs 0.91 ms as a list on the H100 (session 8; 3.6 ms as an nnx.State).
 # DISPATCH=0 skips it (a short call).

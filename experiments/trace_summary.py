@@ -74,21 +74,40 @@ def idle_gaps(spans: list[tuple[float, float]], calls: int, long_us: float = 100
 
 
 def long_gaps(kernels: list[dict], shapes: dict[str, str] | None = None, long_us: float = 100.0,
-              top: int = 8) -> list[dict]:
+              top: int = 8, host: list[dict] | None = None) -> list[dict]:
   """The largest idle gaps with where they fall: the kernel before and after (family) and the
   start offset in ms from the first kernel, so a stall inside a call (a graph update, a host
-  sync per loop iteration) is told apart from the host time between calls."""
+  sync per loop iteration) is told apart from the host time between calls. With `host`
+  events, each gap also lists what the host ran during it (`host_during`)."""
   ordered = sorted(kernels, key=lambda e: e["ts"])
   t0, end, before, found = ordered[0]["ts"], None, None, []
   for e in ordered:
     if end is not None and e["ts"] - end >= long_us:
       found.append({"ms": round((e["ts"] - end) / 1e3, 3), "at_ms": round((end - t0) / 1e3, 3),
                     "after": kernel_family(before, shapes)[:60],
-                    "before": kernel_family(e["name"], shapes)[:60]})
+                    "before": kernel_family(e["name"], shapes)[:60], "_span": (end, e["ts"])})
     stop = e["ts"] + e.get("dur", 0.0)
     if end is None or stop > end:
       end, before = stop, e["name"]
-  return sorted(found, key=lambda g: -g["ms"])[:top]
+  found = sorted(found, key=lambda g: -g["ms"])[:top]
+  for gap in found:
+    a, b = gap.pop("_span")
+    if host is not None:
+      gap["host_during"] = host_overlap(host, a, b)
+  return found
+
+
+def host_overlap(host: list[dict], a: float, b: float, top: int = 8) -> list[dict]:
+  """The host events that cover most of [a, b] (us), innermost first: the enclosing call
+  stack (Execute, ExecuteThunks) overlaps any gap, so the short events inside name the work."""
+  hits: dict[str, float] = collections.defaultdict(float)
+  for e in host:
+    lo, hi = max(a, e["ts"]), min(b, e["ts"] + e.get("dur", 0.0))
+    if hi > lo and e.get("dur", 0.0) < 50 * (b - a):  # not a whole-trace enclosing span
+      hits[kernel_family(e["name"])[:60]] += hi - lo
+  ranked = sorted(hits.items(), key=lambda kv: kv[1])  # least overlap = innermost events
+  ranked = [kv for kv in ranked if kv[1] >= 0.05 * (b - a)][:top]
+  return [{"name": n, "ms": round(v / 1e3, 3)} for n, v in ranked]
 
 
 def summarize(path: str, calls: int = 1, top: int = 10, hlo_text: str | None = None) -> dict:
@@ -111,18 +130,18 @@ def summarize(path: str, calls: int = 1, top: int = 10, hlo_text: str | None = N
     by_family[kernel_family(e["name"], shapes)].append(e.get("dur", 0.0))
   span = max(b for _, b in spans) - min(a for a, _ in spans)
   host: dict[str, list[float]] = collections.defaultdict(list)
+  host_events = [e for e in events if e.get("ph") == "X" and e.get("pid") not in device_pids]
   updates = 0
-  for e in events:
-    if e.get("ph") == "X" and e.get("pid") not in device_pids:
-      host[kernel_family(e["name"])].append(e.get("dur", 0.0))
-      updates += e["name"].startswith("command_buffer::update")
+  for e in host_events:
+    host[kernel_family(e["name"])].append(e.get("dur", 0.0))
+    updates += e["name"].startswith("command_buffer::update")
   return {
       "device_events": len(kernels) // calls,
       # CUDA-graph re-recordings per call (host TraceMe events; only where command buffers run
       # under the profiler: `xla_enable_command_buffers_during_profiling`, else XLA runs the
       # thunks op by op while tracing).
       "command_buffer_updates": round(updates / calls, 1),
-      "long_gaps": long_gaps(kernels, shapes),
+      "long_gaps": long_gaps(kernels, shapes, host=host_events),
       "busy_ms": round(_union_us(spans) / calls / 1e3, 3),
       "span_ms": round(span / calls / 1e3, 3),
       "top": _ranked(by_name, calls, top),

@@ -104,6 +104,12 @@ def test_idle_gaps_split_launch_latency_from_host_stalls():
   kernels[3]["name"] = "gemm_fusion_dot_7"
   assert trace_summary.long_gaps(kernels, {"gemm_fusion_dot_7": "bf16[32,9216]"})[0]["before"] == (
       "gemm_fusion_dot bf16[32,9216]")
+  # What the host ran during the stall: the innermost events, not the call enclosing it all.
+  host = [{"name": "Execute", "ts": 0, "dur": 480}, {"name": "command_buffer::update_3", "ts": 45,
+          "dur": 300}, {"name": "Allocate", "ts": 350, "dur": 80}, {"name": "tick", "ts": 41, "dur": 2}]
+  assert trace_summary.long_gaps(kernels, host=host)[0]["host_during"] == [
+      {"name": "Allocate", "ms": 0.08}, {"name": "command_buffer::update", "ms": 0.3},
+      {"name": "Execute", "ms": 0.4}]
 
 
 def test_dispatch_bench_shows_the_state_flatten_cost():
