@@ -173,7 +173,8 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
                                                      hlo_text=compiled.as_text())
       if a.keep_traces and name == "plan":  # the raw trace, for a timeline viewer (Perfetto)
         os.makedirs(a.keep_traces, exist_ok=True)
-        kept = os.path.join(a.keep_traces, f"plan-{len(os.listdir(a.keep_traces))}.json.gz")
+        n = sum(f.startswith("plan-") for f in os.listdir(a.keep_traces))
+        kept = os.path.join(a.keep_traces, f"plan-{n}.json.gz")
         shutil.copy(path, kept)
         res["trace_plan_file"] = kept
   return res

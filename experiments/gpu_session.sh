@@ -41,8 +41,16 @@ for m in ("SKIP_TEMP", "SKIP_PROFILED", "NEVER_UPDATE", "CAPTURE_CMD_NEVER_UPDAT
     pass
 PY
 )
-modes=$(echo $modes | tr ' ' '\n' | head -n ${MAX_MODES:-2})  # MAX_MODES=0 skips them
-echo "update modes to run: ${modes:-none}"
+modes=$(echo $modes | tr ' ' '\n' | head -n ${MAX_MODES:-1})  # MAX_MODES=0 skips them
+echo "update modes to run:" ${modes:-none}
+# Host cost per static thunk vs per executed kernel, with graphs and without (~2 x 60 s;
+# THUNKS=0 skips): is the stall after each program's first kernels a walk over its ~2,000
+# thunks? (experiments/bench_thunks.py)
+if (( ${THUNKS:-1} )); then
+  step 75 python -m experiments.bench_thunks --out "$OUT/thunks.jsonl"
+  XLA_FLAGS="--xla_gpu_enable_command_buffer=" step 75 python -m experiments.bench_thunks \
+    --out "$OUT/thunks.jsonl"
+fi
 # The loop's two attention shapes alone, kernel settings vs XLA (~1.5 min; DECODE=0 skips).
 (( ${DECODE:-1} )) && step 100 python -m experiments.bench_decode_attention --calls 10 \
   --warps 4 --out "$OUT/decode.jsonl"
@@ -50,14 +58,16 @@ echo "update modes to run: ${modes:-none}"
 # 8 files come back: keep the traced variants to 4 or fewer).
 trace=(); (( ${TRACE:-1} )) && trace=(--trace /tmp/trace --keep_traces "$OUT")
 nmodes=$(echo $modes | wc -w)
-# Each update mode gets MODE_S seconds over the first two variants, after the main run.
+# Each update mode gets MODE_S seconds over the first MODE_N variants, after the main run.
 reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-170} + 5 ))
+# BENCH_ARGS: more bench_infer arguments (a CPU smoke run of this script: "--preset tiny
+# --impl xla --steps 2").
 step $(( deadline - $(date +%s) - reserve )) python -m experiments.bench_infer \
-  --calls ${CALLS:-40} "${trace[@]}" --out "$OUT/infer.jsonl" --variants "$@"
+  --calls ${CALLS:-40} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/infer.jsonl" --variants "$@"
 for m in $modes; do
   XLA_FLAGS="--xla_gpu_command_buffer_update_mode=$m" step ${MODE_S:-170} \
-    python -m experiments.bench_infer --calls ${CALLS:-40} --out "$OUT/infer.jsonl" \
-    --variants "${@:1:2}"
+    python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} --out "$OUT/infer.jsonl" \
+    --variants "${@:1:${MODE_N:-2}}"
 done
 # Host cost per call with the serving layout's 1,357 weight buffers (tiny widths): a no-op
 # over them costs 0.91 ms as a list on the H100 (session 8; 3.6 ms as an nnx.State).

@@ -164,3 +164,13 @@ def test_deviceless_gpu_kernel_count_of_the_action_loop(tmp_path):
   reductions = sum(n for k, n in loop["loop0_families"].items() if k.startswith("input_reduce"))
   assert reductions == layers
   assert row["plan"]["loop0_kernels"] == loop["loop0_kernels"]
+
+
+def test_thunk_bench_separates_static_thunks_from_executed_kernels():
+  from experiments import bench_thunks
+  rows = bench_thunks.main(bench_thunks.Args(links=(20, 60), trips=10, calls=3))
+  # Looping runs the same links with a tenth of the static kernels.
+  for r in rows:
+    assert r["thunks_looped"] * 5 < r["thunks_straight"], r
+  assert rows[1]["thunks_straight"] == 3 * rows[0]["thunks_straight"]
+  assert "us_per_static_thunk" in rows[-1] and "us_per_static_thunk_fresh" in rows[-1]
