@@ -31,7 +31,7 @@ from experiments import benchlog
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-  links: tuple[int, ...] = (100, 300, 600)  # chain links run per call (a few kernels each)
+  links: tuple[int, ...] = (100, 400)  # chain links run per call (a few kernels each)
   trips: int = 10  # loop trips of the `looped` programs
   calls: int = 30
   out: str | None = None

@@ -43,12 +43,12 @@ PY
 )
 modes=$(echo $modes | tr ' ' '\n' | head -n ${MAX_MODES:-1})  # MAX_MODES=0 skips them
 echo "update modes to run:" ${modes:-none}
-# Host cost per static thunk vs per executed kernel, with graphs and without (~2 x 60 s;
+# Host cost per static thunk vs per executed kernel, with graphs and without (~1 min each;
 # THUNKS=0 skips): is the stall after each program's first kernels a walk over its ~2,000
 # thunks? (experiments/bench_thunks.py)
 if (( ${THUNKS:-1} )); then
-  step 75 python -m experiments.bench_thunks --out "$OUT/thunks.jsonl"
-  XLA_FLAGS="--xla_gpu_enable_command_buffer=" step 75 python -m experiments.bench_thunks \
+  step 90 python -m experiments.bench_thunks --out "$OUT/thunks.jsonl"
+  XLA_FLAGS="--xla_gpu_enable_command_buffer=" step 90 python -m experiments.bench_thunks \
     --out "$OUT/thunks.jsonl"
 fi
 # The loop's two attention shapes alone, kernel settings vs XLA (~1.5 min; DECODE=0 skips).
