@@ -71,11 +71,11 @@ def main(a: Args) -> list[dict]:
   fresh = [jnp.full((8, 128), 1.0 + i, jnp.float32) for i in range(2)]  # addresses alternate
   rows = []
   for n in a.links:
-    straight, looped = programs(n, a.trips)
+    compiled = {name: fn.lower(same[0]).compile()
+                for name, fn in zip(("straight", "looped"), programs(n, a.trips))}
     row = {"bench": "thunks", "links": n, "trips": a.trips,
-           "thunks_straight": kernels_in(straight.lower(same[0]).compile()),
-           "thunks_looped": kernels_in(looped.lower(same[0]).compile())}
-    for name, fn in (("straight", straight), ("looped", looped)):
+           **{f"thunks_{name}": kernels_in(c) for name, c in compiled.items()}}
+    for name, fn in compiled.items():
       row[f"{name}_ms"] = round(median_ms(fn, same, a.calls), 3)
       row[f"{name}_fresh_ms"] = round(median_ms(fn, fresh, a.calls), 3)
     rows.append(row)
