@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from experiments import benchlog
+from experiments import benchlog, kernel_count
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,9 +52,11 @@ def programs(n: int, trips: int):
 
 
 def kernels_in(compiled) -> int:
-  """Static kernel thunks: fusions in the optimized HLO, a loop body's counted once (both
-  programs run about the same number of kernels per call)."""
-  return compiled.as_text().count(" fusion(")
+  """Static kernel thunks: the launches of the entry computation and of each loop body,
+  counted once (both programs run about the same number of kernels per call)."""
+  comps = kernel_count.computations(compiled.as_text())
+  return sum(sum(kernel_count.launches(comps[name]).values())
+             for name in ("ENTRY", *kernel_count.loop_bodies(comps)))
 
 
 def median_ms(fn, inputs: list[jax.Array], calls: int) -> float:

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One device call's worth of GPU benchmarks, most important first; each step starts only if
-# its time budget still fits inside the call. Results: $OUT/*.jsonl, logs: $OUT/session.log.
+# its time budget still fits inside the call. Results: $OUT/results.jsonl (one line a result,
+# each with its bench's fields), logs: $OUT/session.log.
 #   bash experiments/gpu_session.sh [VARIANT ...]   (on the device, with wheels/ carried)
 set -u
 export PYTHONPATH=.:$(ls wheels/*.whl | tr '\n' ':') PYTHONUNBUFFERED=1
@@ -31,7 +32,7 @@ fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations
 # to fixed addresses. A process-wide flag (it picks the allocator), so one process a mode.
-modes=$(python - <<'PY' 2>/dev/null
+modes=$( (( ${MAX_MODES:-1} )) && python - <<'PY' 2>/dev/null
 import jax, jax.numpy as jnp
 for m in ("SKIP_TEMP", "SKIP_PROFILED", "NEVER_UPDATE", "CAPTURE_CMD_NEVER_UPDATE"):
   try:
@@ -47,15 +48,15 @@ echo "update modes to run:" ${modes:-none}
 # THUNKS=0 skips): is the stall after each program's first kernels a walk over its ~2,000
 # thunks? (experiments/bench_thunks.py)
 if (( ${THUNKS:-1} )); then
-  step 90 python -m experiments.bench_thunks --out "$OUT/thunks.jsonl"
+  step 90 python -m experiments.bench_thunks --out "$OUT/results.jsonl"
   XLA_FLAGS="--xla_gpu_enable_command_buffer=" step 90 python -m experiments.bench_thunks \
-    --out "$OUT/thunks.jsonl"
+    --out "$OUT/results.jsonl"
 fi
 # The loop's two attention shapes alone, kernel settings vs XLA (~1.5 min; DECODE=0 skips).
 (( ${DECODE:-1} )) && step 100 python -m experiments.bench_decode_attention --calls 10 \
-  --warps 4 --out "$OUT/decode.jsonl"
+  --warps 4 --out "$OUT/results.jsonl"
 # TRACE=1 (default) profiles every variant and keeps each raw `plan` trace in $OUT (at most
-# 8 files come back: keep the traced variants to 4 or fewer).
+# 8 files come back, 3 of them the log, the target and the results: trace 5 variants or fewer).
 trace=(); (( ${TRACE:-1} )) && trace=(--trace /tmp/trace --keep_traces "$OUT")
 nmodes=$(echo $modes | wc -w)
 # Each update mode gets MODE_S seconds over the first MODE_N variants, after the main run.
@@ -63,13 +64,13 @@ reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-170} + 5 ))
 # BENCH_ARGS: more bench_infer arguments (a CPU smoke run of this script: "--preset tiny
 # --impl xla --steps 2").
 step $(( deadline - $(date +%s) - reserve )) python -m experiments.bench_infer \
-  --calls ${CALLS:-40} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/infer.jsonl" --variants "$@"
+  --calls ${CALLS:-40} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/results.jsonl" --variants "$@"
 for m in $modes; do
   XLA_FLAGS="--xla_gpu_command_buffer_update_mode=$m" step ${MODE_S:-170} \
-    python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} --out "$OUT/infer.jsonl" \
+    python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} --out "$OUT/results.jsonl" \
     --variants "${@:1:${MODE_N:-2}}"
 done
 # Host cost per call with the serving layout's 1,357 weight buffers (tiny widths): a no-op
 # over them costs 0.91 ms as a list on the H100 (session 8; 3.6 ms as an nnx.State).
 # DISPATCH=0 skips it (a short call).
-(( ${DISPATCH:-1} )) && step 85 python -m experiments.bench_dispatch --out "$OUT/dispatch.jsonl"
+(( ${DISPATCH:-1} )) && step 85 python -m experiments.bench_dispatch --out "$OUT/results.jsonl"

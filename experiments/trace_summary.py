@@ -80,20 +80,20 @@ def long_gaps(kernels: list[dict], shapes: dict[str, str] | None = None, long_us
   sync per loop iteration) is told apart from the host time between calls. With `host`
   events, each gap also lists what the host ran during it (`host_during`)."""
   ordered = sorted(kernels, key=lambda e: e["ts"])
-  t0, end, before, found = ordered[0]["ts"], None, None, []
+  t0, end, before, spans = ordered[0]["ts"], None, None, []
   for e in ordered:
     if end is not None and e["ts"] - end >= long_us:
-      found.append({"ms": round((e["ts"] - end) / 1e3, 3), "at_ms": round((end - t0) / 1e3, 3),
-                    "after": kernel_family(before, shapes)[:60],
-                    "before": kernel_family(e["name"], shapes)[:60], "_span": (end, e["ts"])})
+      spans.append((end, e["ts"], before, e["name"]))
     stop = e["ts"] + e.get("dur", 0.0)
     if end is None or stop > end:
       end, before = stop, e["name"]
-  found = sorted(found, key=lambda g: -g["ms"])[:top]
-  for gap in found:
-    a, b = gap.pop("_span")
+  found = []
+  for a, b, after, nxt in sorted(spans, key=lambda g: g[0] - g[1])[:top]:
+    gap = {"ms": round((b - a) / 1e3, 3), "at_ms": round((a - t0) / 1e3, 3),
+           "after": kernel_family(after, shapes)[:60], "before": kernel_family(nxt, shapes)[:60]}
     if host is not None:
       gap["host_during"] = host_overlap(host, a, b)
+    found.append(gap)
   return found
 
 
