@@ -135,10 +135,22 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
     # Again on the same observation buffers: only the output's (and maybe the temp's)
     # address can differ from the previous execution, so graphs need few or no updates.
     t5 = time.perf_counter(); jax.block_until_ready(plan_c(w, o, ins, key(i), None, n0))
-    return t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, time.perf_counter() - t5
+    # Prefill and loop as two programs, dispatched back to back: does the host's start-up
+    # work of the second overlap the first's kernels?
+    t6 = time.perf_counter(); jax.block_until_ready(samp_c(w, pre_c(w, o, ins), key(i), None, n0))
+    return (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5,
+            time.perf_counter() - t6)
 
   times = np.array([call(i) for i in range(a.calls + 5)][5:])
-  t_pre, t_samp, t_one, t_same, t_plan, t_replan = times.T
+  t_pre, t_samp, t_one, t_same, t_plan, t_replan, t_piped = times.T
+  # After the timed calls moved every buffer many times: `plan` on each observation equals
+  # its prefill + loop, and the two observations' chunks differ (a graph left pointing at
+  # old addresses, as an update mode could leave it, would fail one or the other).
+  got = [np.asarray(plan_c(w, o, ins, key(7), None, n0), np.float32) for o in obs_pair]
+  want = [np.asarray(samp_c(w, pre_c(w, o, ins), key(7), None, n0), np.float32)
+          for o in obs_pair]
+  rel = lambda x, y: float(np.linalg.norm(x - y) / max(np.linalg.norm(y), 1e-12))
+  plan_err, obs_change = max(map(rel, got, want)), rel(*got)
   counts = count_params(vcfg)
   nbytes = {k: 2 * counts[k] for k in ("video_expert", "action_expert")}  # bf16 weights
   pf = flops.prefill_flops(vcfg, instruction_cached=layout["instruction"])
@@ -152,7 +164,8 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
          "per_step_ms": round((pct(t_samp, 50) - pct(t_one, 50)) / max(a.steps - 1, 1), 3),
          "total_ms_p50": pct(t_pre + t_samp, 50), "total_ms_p99": pct(t_pre + t_samp, 99),
          "plan_ms_p50": pct(t_plan, 50), "plan_ms_p99": pct(t_plan, 99),
-         "plan_same_obs_ms_p50": pct(t_replan, 50),
+         "plan_same_obs_ms_p50": pct(t_replan, 50), "pipelined_ms_p50": pct(t_piped, 50),
+         "plan_vs_split_rel_err": plan_err, "plan_obs_change_rel": obs_change,
          "floor_prefill_ms": round(1e3 * floor_pre, 2), "floor_step_ms": round(1e3 * floor_step, 3),
          "floor_total_ms": round(1e3 * (floor_pre + a.steps * floor_step), 2),
          "compile_prefill_s": round(c_pre, 1), "compile_loop_s": round(c_samp, 1),

@@ -19,15 +19,15 @@ python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
 # Variants are the script's arguments. By default, in order of what they can decide
 # (session 8, H100: XLA loop plan 35.5 ms; Pallas with key splits 6,11 34.7, ~5 ms of each
-# not kernel time): the XLA loop; the Pallas loop with splits (its rotation now a pair-swap
-# MMA); the same traced with graphs on (what the host runs in the ~4 ms stall after each
-# program's first kernels); without command buffers (what graphs save or cost). Contexts
-# are full length (the Pallas cross-attention's worst case).
+# not kernel time): the Pallas loop with splits (its rotation now a pair-swap MMA); the same
+# traced with graphs on (what the host runs in the ~4 ms stall after each program's first
+# kernels); without command buffers (what graphs save or cost); the XLA loop last (the
+# baseline on this card). Contexts are full length (the Pallas cross-attention's worst case).
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$B" "$P" "$P xla_enable_command_buffers_during_profiling=true" \
-    "$P xla_gpu_enable_command_buffer="
+  set -- "$P" "$P xla_enable_command_buffers_during_profiling=true" \
+    "$P xla_gpu_enable_command_buffer=" "$B"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations
@@ -60,15 +60,15 @@ fi
 trace=(); (( ${TRACE:-1} )) && trace=(--trace /tmp/trace --keep_traces "$OUT")
 nmodes=$(echo $modes | wc -w)
 # Each update mode gets MODE_S seconds over the first MODE_N variants, after the main run.
-reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-170} + 5 ))
+reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-120} + 5 ))
 # BENCH_ARGS: more bench_infer arguments (a CPU smoke run of this script: "--preset tiny
 # --impl xla --steps 2").
 step $(( deadline - $(date +%s) - reserve )) python -m experiments.bench_infer \
   --calls ${CALLS:-40} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/results.jsonl" --variants "$@"
 for m in $modes; do
-  XLA_FLAGS="--xla_gpu_command_buffer_update_mode=$m" step ${MODE_S:-170} \
+  XLA_FLAGS="--xla_gpu_command_buffer_update_mode=$m" step ${MODE_S:-120} \
     python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} --out "$OUT/results.jsonl" \
-    --variants "${@:1:${MODE_N:-2}}"
+    --variants "${@:1:${MODE_N:-1}}"
 done
 # Host cost per call with the serving layout's 1,357 weight buffers (tiny widths): a no-op
 # over them costs 0.91 ms as a list on the H100 (session 8; 3.6 ms as an nnx.State).
