@@ -44,14 +44,12 @@ PY
 )
 modes=$(echo $modes | tr ' ' '\n' | head -n ${MAX_MODES:-1})  # MAX_MODES=0 skips them
 echo "update modes to run:" ${modes:-none}
-# Host cost per static thunk vs per executed kernel, with graphs and without (~1 min each;
-# THUNKS=0 skips): is the stall after each program's first kernels a walk over its ~2,000
-# thunks? (experiments/bench_thunks.py)
-if (( ${THUNKS:-1} )); then
-  step 90 python -m experiments.bench_thunks --out "$OUT/results.jsonl"
-  XLA_FLAGS="--xla_gpu_enable_command_buffer=" step 90 python -m experiments.bench_thunks \
-    --out "$OUT/results.jsonl"
-fi
+# Host cost per static thunk vs per executed kernel, with graphs (THUNKS>=1) and without
+# (THUNKS=2, the default; ~1 min each; THUNKS=0 skips): is the stall after each program's
+# first kernels a walk over its ~2,000 thunks? (experiments/bench_thunks.py)
+(( ${THUNKS:-2} >= 1 )) && step 90 python -m experiments.bench_thunks --out "$OUT/results.jsonl"
+(( ${THUNKS:-2} >= 2 )) && XLA_FLAGS="--xla_gpu_enable_command_buffer=" step 90 \
+  python -m experiments.bench_thunks --out "$OUT/results.jsonl"
 # The loop's two attention shapes alone, kernel settings vs XLA (~1.5 min; DECODE=0 skips).
 (( ${DECODE:-1} )) && step 100 python -m experiments.bench_decode_attention --calls 10 \
   --warps 4 --out "$OUT/results.jsonl"
