@@ -3,6 +3,11 @@
 # its time budget still fits inside the call. Results: $OUT/results.jsonl (one line a result,
 # each with its bench's fields), logs: $OUT/session.log.
 #   bash experiments/gpu_session.sh [VARIANT ...]   (on the device, with wheels/ carried)
+# wheels/ (gitignored; the device image lacks tyro), fetched here once:
+#   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 \
+#     --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
+#     --platform manylinux2014_x86_64 -d wheels tyro docstring-parser typeguard shtab \
+#     typing-inspection
 set -u
 export PYTHONPATH=.:$(ls wheels/*.whl | tr '\n' ':') PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
