@@ -59,7 +59,7 @@ def pct(xs, q):
 
 
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "loop_impl",
-                "impl", "kernel", "splits", "max_block", "xla_*")
+                "impl", "kernel", "splits", "max_block", "merge", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -86,6 +86,8 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["decode_splits"] = tuple(int(v) for v in value.split(","))
     elif key == "max_block":
       overrides["decode_max_block"] = int(value)
+    elif key == "merge":  # 1: the Pallas loop merges its key splits in a kernel of its own
+      overrides["decode_merge_kernel"] = bool(int(value))
     else:
       raise ValueError(f"unknown variant key {key!r} in {text!r} ({', '.join(VARIANT_KEYS)})")
   return overrides, layout, options

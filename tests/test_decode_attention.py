@@ -34,6 +34,29 @@ def test_kernel_equals_xla_attention(k_splits, lengths):
                                                        interpret=True), out, atol=1e-6)
 
 
+@pytest.mark.parametrize("lengths", [None, (50, 96), (0, 20)])
+def test_merge_kernel_equals_xla_merge(lengths):
+  """The key splits merged by a Pallas kernel of their own, written straight into [B, L, H, K]:
+  the same as XLA's merge, also where whole splits hold no valid key (length 20 leaves two of
+  three empty) and where a row has none at all (length 0: zeros)."""
+  q, k, v = _qkv()
+  n = None if lengths is None else jnp.array(lengths)
+  xla = decode_attention.attend(q, k, v, n, k_splits=3, interpret=True)
+  out = decode_attention.attend(q, k, v, n, k_splits=3, merge_kernel=True, interpret=True)
+  np.testing.assert_allclose(out, xla, rtol=1e-6, atol=1e-6)
+  empty = int(lengths is not None and lengths[0] == 0)  # XLA's row would be the mean of v
+  if empty:
+    np.testing.assert_array_equal(out[0], 0.0)
+  ref = jax.nn.dot_product_attention(q, k, v, key_value_seq_lengths=n)
+  np.testing.assert_allclose(out[empty:], ref[empty:], rtol=2e-5, atol=2e-5)
+  # Split maxima 80 apart: exp(m_j - max) must not overflow or lose the larger split.
+  o, m, s = (jax.random.normal(jax.random.key(i), shape, jnp.float32) for i, shape in
+             enumerate([(1, 2, 3, 32, 128), (1, 2, 3, 32), (1, 2, 3, 32)]))
+  m, s = m + jnp.array([0.0, 80.0, -80.0])[:, None], jnp.abs(s) + 1.0
+  np.testing.assert_allclose(decode_attention.merge(o, m, s, jnp.float32, kernel=True, interpret=True),
+                             decode_attention.merge(o, m, s, jnp.float32), rtol=1e-6, atol=1e-6)
+
+
 @pytest.mark.parametrize("k_splits", [1, 3])
 def test_two_key_sets_equal_attention_over_their_concatenation(k_splits):
   """Cached prefix + own rows, the own rows given as planes of larger arrays (as the action
@@ -110,15 +133,17 @@ def test_action_loop_with_pallas_attention_equals_xla():
   randomize_heads(model)
   obs = observation(example_batch(base, 2, seed=1))
   actions = {}
-  for impl, splits in (("xla", (1, 1)), ("pallas", (1, 1)), ("pallas", (2, 1))):
-    model.config = dataclasses.replace(base, action_attention_impl=impl, decode_splits=splits)
+  for impl, splits, merge in (("xla", (1, 1), False), ("pallas", (1, 1), False),
+                              ("pallas", (2, 1), False), ("pallas", (2, 2), True)):
+    model.config = dataclasses.replace(base, action_attention_impl=impl, decode_splits=splits,
+                                       decode_merge_kernel=merge)
     attention._FALLBACKS.clear()
     planner = inference.Planner(model, 4)
-    actions[impl, splits] = planner.plan(obs, jax.random.key(2))
+    actions[impl, splits, merge] = planner.plan(obs, jax.random.key(2))
     assert not attention._FALLBACKS, attention._FALLBACKS  # every loop call took the kernel
-  xla = actions.pop(("xla", (1, 1)))
+  xla = actions.pop(("xla", (1, 1), False))
   assert float(jnp.abs(xla).max()) > 0.5
-  for out in actions.values():  # unsplit, and the cached prefix in two splits
+  for out in actions.values():  # unsplit, split (merged by XLA, then by the merge kernel)
     np.testing.assert_allclose(out, xla, rtol=1e-4, atol=1e-4)
 
 

@@ -75,9 +75,11 @@ class ModelConfig:
   action_attention_impl: str | None = None
   # The Pallas kernel's key splits (self-attention's cached prefix, cross-attention's
   # context) and largest key tile: at batch 1 a (head) program per SM leaves most of an
-  # H100's 132 idle (24 self, 8 cross heads); splits are merged in XLA (1-2 fusions).
+  # H100's 132 idle (24 self, 8 cross heads); splits are merged in XLA (2 fusions) or, with
+  # `decode_merge_kernel`, in one more Pallas kernel (not yet timed on a GPU).
   decode_splits: tuple[int, int] = (1, 1)
   decode_max_block: int = 64
+  decode_merge_kernel: bool = False
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
@@ -140,7 +142,8 @@ class ModelConfig:
   def decode_kernel(self, which: int) -> dict:
     """`decode_attention.attend` settings of the action loop's self- (0) or cross- (1)
     attention."""
-    return {"k_splits": self.decode_splits[which], "max_block": self.decode_max_block}
+    return {"k_splits": self.decode_splits[which], "max_block": self.decode_max_block,
+            "merge_kernel": self.decode_merge_kernel}
 
   @property
   def action_kv_slots(self) -> bool:

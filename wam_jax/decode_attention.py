@@ -9,7 +9,8 @@ self- or cross-attention is one launch. 32 queries fill the tensor-core tiles (M
 a single decode query would leave idle; parallelism is batch x heads (24 self, 8 cross) and,
 when `k_splits` > 1, splits of the first key set (later sets go to the last split) merged in
 XLA (H100, session 8: 6 splits of the self-attention's 384 cached keys took it from 25 to 10 us
-a call, with the rotation then done by strided loads).
+a call, with the rotation then done by strided loads) or by a second kernel (`merge`: one
+launch instead of XLA's two, 60 fewer kernels per action step at 30 layers; not yet timed).
 
 The keys may come as two sets read where they lie — the cached prefix and the step's own
 rows — so the action loop writes no K/V into a joint buffer (2 kernels per layer and step);
@@ -157,9 +158,39 @@ def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count):
     o_ref[...] = (o_LK / jnp.maximum(s_L, 1e-30)[:, None]).astype(o_ref.dtype)
 
 
+def _merge_kernel(o_ref, m_ref, s_ref, out_ref, *, splits):
+  """One (batch, head): the splits' unnormalised partials weighted by exp(m_j - max_j m_j)."""
+  m = [m_ref[j, :] for j in range(splits)]  # one [L] load per split: blocks stay powers of 2
+  top_L = functools.reduce(jnp.maximum, m)
+  w = [jnp.exp(m_j - top_L) for m_j in m]
+  acc_LK = sum(o_ref[j, :, :] * w_j[:, None] for j, w_j in enumerate(w))
+  den_L = sum(s_ref[j, :] * w_j for j, w_j in enumerate(w))
+  out_ref[...] = (acc_LK / jnp.maximum(den_L, 1e-30)[:, None]).astype(out_ref.dtype)
+
+
+def merge(o_BHJLK, m_BHJL, s_BHJL, dtype, *, kernel: bool = False, interpret: bool = False):
+  """The key splits' partials -> [B, L, H, K]: in XLA (a weights fusion, then the weighted
+  sum with its transpose: two kernels) or as one Pallas kernel writing [B, L, H, K] directly."""
+  if not kernel:
+    w_BHJL = jnp.exp(m_BHJL - m_BHJL.max(axis=2, keepdims=True))
+    o_BHLK = (o_BHJLK * w_BHJL[..., None]).sum(2) / jnp.maximum(
+        (s_BHJL * w_BHJL).sum(2), 1e-30)[..., None]
+    return o_BHLK.transpose(0, 2, 1, 3).astype(dtype)
+  b, h, j, l, d = o_BHJLK.shape
+  stat = pl.BlockSpec((None, None, j, l), lambda bi, hi: (bi, hi, 0, 0))
+  return pl.pallas_call(
+      functools.partial(_merge_kernel, splits=j), grid=(b, h),
+      in_specs=[pl.BlockSpec((None, None, j, l, d), lambda bi, hi: (bi, hi, 0, 0, 0)), stat, stat],
+      out_specs=pl.BlockSpec((None, l, None, d), lambda bi, hi: (bi, 0, hi, 0)),
+      out_shape=jax.ShapeDtypeStruct((b, l, h, d), dtype), interpret=interpret,
+      name="decode_attention_merge", compiler_params=plgpu.CompilerParams(num_warps=4),
+  )(o_BHJLK, m_BHJL, s_BHJL)
+
+
 def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_kv=None, *,
            rope=None, k_splits: int = 1, max_block: int = 64, num_warps: int = 4,
-           num_stages: int = 2, interpret: bool = False) -> jax.Array:
+           num_stages: int = 2, merge_kernel: bool = False,
+           interpret: bool = False) -> jax.Array:
   """softmax(q k^T / sqrt(K)) v over the first `kv_lengths_B` keys (all if None), and over
   the keys of `extra_kv` = (k, v) after them if given: [B, L, H, K]. Any operand may be a
   `plane` (array, g) instead of an array.
@@ -169,6 +200,7 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   is no kernel of its own; the first set's keys are taken as already rotated (the cache).
 
   A row with no valid key returns zeros (XLA's masked softmax would return the mean of v).
+  `merge_kernel`: merge the key splits in a second Pallas kernel instead of XLA's two.
   """
   sets = [(k_BSHK, v_BSHK)] + ([] if extra_kv is None else [tuple(extra_kv)])
   if kv_lengths_B is not None and extra_kv is not None:
@@ -216,8 +248,4 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   )(*args)
   if k_splits == 1:
     return outs[0]
-  o_BHJLK, m_BHJL, s_BHJL = outs
-  w_BHJL = jnp.exp(m_BHJL - m_BHJL.max(axis=2, keepdims=True))
-  o_BHLK = (o_BHJLK * w_BHJL[..., None]).sum(2) / jnp.maximum(
-      (s_BHJL * w_BHJL).sum(2), 1e-30)[..., None]
-  return o_BHLK.transpose(0, 2, 1, 3).astype(dtype)
+  return merge(*outs, dtype, kernel=merge_kernel, interpret=interpret)
