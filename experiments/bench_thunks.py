@@ -86,7 +86,8 @@ def main(a: Args) -> list[dict]:
         rows[0]["thunks_straight"] - rows[0]["thunks_looped"])
     for key in ("", "_fresh"):
       d = lambda r: r[f"straight{key}_ms"] - r[f"looped{key}_ms"]
-      rows[-1][f"us_per_static_thunk{key}"] = round(1e3 * (d(rows[-1]) - d(rows[0])) / max(dn, 1), 3)
+      slope = 1e3 * (d(rows[-1]) - d(rows[0])) / max(dn, 1)
+      rows[-1][f"us_per_static_thunk{key}"] = round(slope, 3)
   return [benchlog.emit(r, a.out) for r in rows]
 
 

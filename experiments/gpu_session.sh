@@ -71,8 +71,8 @@ step $(( deadline - $(date +%s) - reserve )) python -m experiments.bench_infer \
   --calls ${CALLS:-40} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/results.jsonl" --variants "$@"
 for m in $modes; do
   XLA_FLAGS="--xla_gpu_command_buffer_update_mode=$m" step ${MODE_S:-120} \
-    python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} --out "$OUT/results.jsonl" \
-    --variants "${@:1:${MODE_N:-1}}"
+    python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} \
+    --out "$OUT/results.jsonl" --variants "${@:1:${MODE_N:-1}}"
 done
 # Host cost per call with the serving layout's 1,357 weight buffers (tiny widths): a no-op
 # over them costs 0.91 ms as a list on the H100 (session 8; 3.6 ms as an nnx.State).

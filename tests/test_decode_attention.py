@@ -53,8 +53,9 @@ def test_merge_kernel_equals_xla_merge(lengths):
   o, m, s = (jax.random.normal(jax.random.key(i), shape, jnp.float32) for i, shape in
              enumerate([(1, 2, 3, 32, 128), (1, 2, 3, 32), (1, 2, 3, 32)]))
   m, s = m + jnp.array([0.0, 80.0, -80.0])[:, None], jnp.abs(s) + 1.0
-  np.testing.assert_allclose(decode_attention.merge(o, m, s, jnp.float32, kernel=True, interpret=True),
-                             decode_attention.merge(o, m, s, jnp.float32), rtol=1e-6, atol=1e-6)
+  kernel = decode_attention.merge(o, m, s, jnp.float32, kernel=True, interpret=True)
+  np.testing.assert_allclose(kernel, decode_attention.merge(o, m, s, jnp.float32),
+                             rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize("k_splits", [1, 3])
