@@ -50,11 +50,17 @@ PY
 )
 modes=$(echo $modes | tr ' ' '\n' | head -n ${MAX_MODES:-1})  # MAX_MODES=0 skips them
 echo "update modes to run:" ${modes:-none}
-# Host cost per static thunk vs per executed kernel, with graphs (THUNKS>=1) and without
-# (THUNKS=2, the default; ~1 min each; THUNKS=0 skips): is the stall after each program's
+# Process-wide flags timed like the modes, first: the temp allocation from its own async
+# allocator at a fixed address every call (XLA's flag text: "improves cuda-graphs
+# performance"); if the temp moves between calls, every graph touching it is re-recorded.
+# SEPARATE=0 skips it.
+proc_flags=(); (( ${SEPARATE:-1} )) && proc_flags=("--xla_gpu_temp_buffer_use_separate_color=true")
+for m in $modes; do proc_flags+=("--xla_gpu_command_buffer_update_mode=$m"); done
+# Host cost per static thunk vs per executed kernel, with graphs (THUNKS>=1, the default) and
+# without (THUNKS=2; ~1 min each; THUNKS=0 skips): is the stall after each program's
 # first kernels a walk over its ~2,000 thunks? (experiments/bench_thunks.py)
-(( ${THUNKS:-2} >= 1 )) && step 90 python -m experiments.bench_thunks --out "$OUT/results.jsonl"
-(( ${THUNKS:-2} >= 2 )) && XLA_FLAGS="--xla_gpu_enable_command_buffer=" step 90 \
+(( ${THUNKS:-1} >= 1 )) && step 90 python -m experiments.bench_thunks --out "$OUT/results.jsonl"
+(( ${THUNKS:-1} >= 2 )) && XLA_FLAGS="--xla_gpu_enable_command_buffer=" step 90 \
   python -m experiments.bench_thunks --out "$OUT/results.jsonl"
 # The loop's two attention shapes alone, kernel settings vs XLA (~1.5 min; DECODE=0 skips).
 (( ${DECODE:-1} )) && step 100 python -m experiments.bench_decode_attention --calls 10 \
@@ -62,15 +68,15 @@ echo "update modes to run:" ${modes:-none}
 # TRACE=1 (default) profiles every variant and keeps each raw `plan` trace in $OUT (at most
 # 8 files come back, 3 of them the log, the target and the results: trace 5 variants or fewer).
 trace=(); (( ${TRACE:-1} )) && trace=(--trace /tmp/trace --keep_traces "$OUT")
-nmodes=$(echo $modes | wc -w)
-# Each update mode gets MODE_S seconds over the first MODE_N variants, after the main run.
+nmodes=${#proc_flags[@]}
+# Each process-wide flag gets MODE_S seconds over the first MODE_N variants, after the main run.
 reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-120} + 5 ))
 # BENCH_ARGS: more bench_infer arguments (a CPU smoke run of this script: "--preset tiny
 # --impl xla --steps 2").
 step $(( deadline - $(date +%s) - reserve )) python -m experiments.bench_infer \
   --calls ${CALLS:-40} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/results.jsonl" --variants "$@"
-for m in $modes; do
-  XLA_FLAGS="--xla_gpu_command_buffer_update_mode=$m" step ${MODE_S:-120} \
+for f in "${proc_flags[@]}"; do
+  XLA_FLAGS="$f" step ${MODE_S:-120} \
     python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} \
     --out "$OUT/results.jsonl" --variants "${@:1:${MODE_N:-1}}"
 done
