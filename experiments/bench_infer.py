@@ -59,7 +59,7 @@ def pct(xs, q):
 
 
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "loop_impl",
-                "impl", "kernel", "splits", "max_block", "merge", "xla_*")
+                "impl", "kernel", "splits", "max_block", "merge", "fused", "rsplits", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -88,6 +88,10 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["decode_max_block"] = int(value)
     elif key == "merge":  # 1: the Pallas loop merges its key splits in a kernel of its own
       overrides["decode_merge_kernel"] = bool(int(value))
+    elif key == "fused":  # 1: residual adds + norms as one kernel each (`residual_norm`)
+      overrides["action_fused_residual"] = bool(int(value))
+    elif key == "rsplits":  # their split-K GEMMs' splits: "o,cross,ffn"
+      overrides["action_residual_splits"] = tuple(int(v) for v in value.split(","))
     else:
       raise ValueError(f"unknown variant key {key!r} in {text!r} ({', '.join(VARIANT_KEYS)})")
   return overrides, layout, options

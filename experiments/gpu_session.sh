@@ -26,14 +26,15 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # (session 8, H100: XLA loop plan 35.5 ms; Pallas with key splits 6,11 34.7, ~5 ms of each
 # not kernel time): the Pallas loop with splits (its rotation now a pair-swap MMA); the same
 # traced with graphs on (what the host runs in the ~4 ms stall after each program's first
-# kernels); the splits merged by a Pallas kernel (60 kernels a step fewer, deviceless);
+# kernels); the splits merged by a Pallas kernel and the residual adds fused into the norms
+# (612 -> 494 kernels a step, deviceless), then the merge alone (552);
 # without command buffers (what graphs save or cost); the XLA loop last (the baseline on
 # this card). Contexts are full length (the Pallas cross-attention's worst case).
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P" "$P xla_enable_command_buffers_during_profiling=true" "$P merge=1" \
-    "$P xla_gpu_enable_command_buffer=" "$B"
+  set -- "$P" "$P xla_enable_command_buffers_during_profiling=true" "$P merge=1 fused=1" \
+    "$P merge=1" "$P xla_gpu_enable_command_buffer=" "$B"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations

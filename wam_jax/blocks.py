@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from wam_jax import attention, axes, layers, rope
+from wam_jax import attention, axes, layers, residual_norm, rope
 from wam_jax.configs import ModelConfig
 
 ACT = (axes.BATCH, axes.SEQ, axes.EMBED)
@@ -136,12 +136,6 @@ class DiTBlock(nnx.Module):
     q, k, v = self.self_attn.query_key_value(layers.adaln(x_BLD, mod[0], mod[1], self.eps))
     return rope.apply(q, cos, sin), rope.apply(k, cos, sin), v
 
-  def qk_v(self, x_BLD, mod):
-    """`Attention.query_key_value`'s joint (qk, v source): q and k normed, not rotated (the
-    decode kernel rotates them on chip)."""
-    return self.self_attn.query_key_value(layers.adaln(x_BLD, mod[0], mod[1], self.eps),
-                                          joint=True)
-
   def context_kv(self, ctx_BCD: jax.Array) -> tuple[jax.Array, jax.Array]:
     return self.cross_attn.key_value(ctx_BCD)
 
@@ -218,24 +212,100 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
   the prefix and the step's own K/V where they lie. Returns (x_a, the carried K/V).
   """
   mod = block.mod(action.e0)
+  h = layers.adaln(x_a, mod[0], mod[1], block.eps)
+  o, slots_kv = _action_self_attention(block, h, action, slots_kv, cfg)
+  impl = cfg.action_attention_impl or cfg.attention_impl
+  x_a = block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
+                     cfg.decode_kernel(1))
+  return x_a, slots_kv
+
+
+def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg: ModelConfig):
+  """Self-attention of the adaLN'd action tokens `h_BLD` over the cached prefix and
+  themselves: (o [B, L, H, K], the carried K/V)."""
   n_prefix = 4 * cfg.tokens_per_frame
-  q_layout = ((attention.ACTION, x_a.shape[1]),)
+  l = h_BLD.shape[1]
+  q_layout = ((attention.ACTION, l),)
   k_layout = attention.prefill_layout(cfg.tokens_per_frame) + q_layout
   impl = cfg.action_attention_impl or cfg.attention_impl
   if cfg.action_kv_slots:
-    q, k, v = block.qkv(x_a, mod, action.cos, action.sin)
+    q, k, v = block.self_attn.query_key_value(h_BLD)
+    q, k = rope.apply(q, action.cos, action.sin), rope.apply(k, action.cos, action.sin)
     write = lambda slots, x: jax.lax.dynamic_update_slice_in_dim(slots, x.astype(slots.dtype),
                                                                  n_prefix, axis=1)
     slots_kv = write(slots_kv[0], k), write(slots_kv[1], v)
     o = attention.directed_attention(q, slots_kv[0].astype(q.dtype), slots_kv[1].astype(q.dtype),
                                      q_layout, k_layout, cfg.attention_kernel, impl)
-  else:  # the directed mask lets the action rows see every key: one unmasked call
-    assert attention.group_plan(q_layout, k_layout) == (((0, x_a.shape[1]),
-                                                         ((0, attention.length(k_layout)),)),)
-    qk, v_src = block.qk_v(x_a, mod)
-    prefix = tuple(x.astype(qk.dtype) for x in slots_kv)
-    o = attention.cached_attention((qk, 0), prefix, ((qk, 1), v_src), impl,
-                                   rope=(action.cos, action.sin), decode=cfg.decode_kernel(0))
-  x_a = block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
-                     cfg.decode_kernel(1))
-  return x_a, slots_kv
+    return o, slots_kv
+  # The directed mask lets the action rows see every key: one unmasked call. q and k come
+  # normed, not rotated: the decode kernel rotates them on chip.
+  assert attention.group_plan(q_layout, k_layout) == (((0, l), ((0, attention.length(k_layout)),)),)
+  qk, v_src = block.self_attn.query_key_value(h_BLD, joint=True)
+  prefix = tuple(x.astype(qk.dtype) for x in slots_kv)
+  o = attention.cached_attention((qk, 0), prefix, ((qk, 1), v_src), impl,
+                                 rope=(action.cos, action.sin), decode=cfg.decode_kernel(0))
+  return o, slots_kv
+
+
+def no_pending(cfg: ModelConfig, rows: int):
+  """`fused_action_block`'s carry into the first layer of a layer scan: a zero FFN output
+  (per-layer blocks start from (None, None, None))."""
+  j = residual_norm.splits_for(cfg.action_ffn_dim, cfg.action_residual_splits[2])
+  zeros = lambda *s: jnp.zeros(s, jnp.float32)
+  return zeros(j, rows, cfg.action_dim), zeros(cfg.action_dim), zeros(6, cfg.action_dim)
+
+
+def apply_pending(x_BLD, pending, e0_BL6D):
+  """The last layer's FFN residual (`fused_action_block` leaves it to the next layer)."""
+  p_JMD, bias_D, table_6D = pending
+  b, l, d = x_BLD.shape
+  gate = residual_norm.Rows(table_6D, 5, e0_BL6D.reshape(b * l, 6, d)).value()
+  return x_BLD + ((p_JMD.sum(0) + bias_D.astype(jnp.float32)) * gate).reshape(b, l, d)
+
+
+def fused_action_block(block: DiTBlock, carry, action: Stream, slots_kv, ctx_kv,
+                       cfg: ModelConfig):
+  """`action_block` with each residual add and the norm after it as one kernel
+  (`wam_jax.residual_norm`; `cfg.action_fused_residual`). carry = (x_a, pending): the
+  previous layer's FFN output as split-K partials, bias and modulation table (its gate is
+  row 5), added here together
+  with this layer's adaLN 1 (`no_pending` before the first layer, `apply_pending` after the
+  last). Same math as `action_block`, rounded differently: the projections' outputs stay
+  fp32 (there: bf16 before the gate)."""
+  x_BLD, (p, bias, gate) = carry
+  b, l, d = x_BLD.shape
+  if action.e0.shape[1] != l:
+    raise ValueError(f"fused residual: {action.e0.shape[1]} time segments for {l} tokens "
+                     "(the action stream has one per token)")
+  e0 = action.e0.reshape(b * l, 6, d).astype(jnp.float32)
+  table = block.modulation[...]
+  row = lambda k, one=False: residual_norm.Rows(table, k, e0, one)
+  norm = lambda p, lin, x, g, scale, shift, eps=block.eps: residual_norm.apply(
+      p, _bias(lin, d), x, g, scale, shift, eps, cfg.dtype)
+  split = lambda y, lin, j: residual_norm.partials(
+      y.reshape(b * l, -1), lin.kernel[...], residual_norm.splits_for(lin.kernel.shape[0], j),
+      cfg.dtype)
+  j_o, j_c, _ = cfg.action_residual_splits
+  if p is None:  # the first of per-layer blocks: nothing pending, XLA's adaLN (one fusion)
+    x = x_BLD.reshape(b * l, d).astype(jnp.float32)
+    h = layers.adaln(x[None], row(0).value()[None], row(1).value()[None], block.eps)[0]
+  else:
+    x, h = residual_norm.apply(p, bias, x_BLD.reshape(b * l, d), residual_norm.Rows(gate, 5, e0),
+                               row(1, True), row(0), block.eps, cfg.dtype)
+  o, slots_kv = _action_self_attention(block, h.reshape(b, l, d), action, slots_kv, cfg)
+  n3 = block.norm3
+  x, h = norm(split(o, block.self_attn.o, j_o), block.self_attn.o, x, row(2),
+              residual_norm.Rows(n3.scale[...]), residual_norm.Rows(n3.bias[...]), n3.eps)
+  impl = cfg.action_attention_impl or cfg.attention_impl
+  q = block.cross_attn.query(h.reshape(b, l, d))
+  c = attention.cross_attention(q, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
+                                cfg.decode_kernel(1))
+  x, h = norm(split(c, block.cross_attn.o, j_c), block.cross_attn.o, x, None, row(4, True), row(3))
+  f = layers.gelu_tanh(block.ffn.fc1(h.reshape(b, l, d)))
+  fc2 = block.ffn.fc2
+  pending = (split(f, fc2, cfg.action_residual_splits[2]), _bias(fc2, d), table)
+  return (axes.constrain(x.reshape(b, l, d), ACT), pending), slots_kv
+
+
+def _bias(lin: layers.Linear, d: int) -> jax.Array:
+  return jnp.zeros((d,), jnp.float32) if lin.bias is None else lin.bias[...]

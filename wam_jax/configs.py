@@ -80,6 +80,12 @@ class ModelConfig:
   decode_splits: tuple[int, int] = (1, 1)
   decode_max_block: int = 64
   decode_merge_kernel: bool = False
+  # The action loop's residual adds and the norms after them as one Pallas kernel each
+  # (`wam_jax.residual_norm`), the projections before them as split-K GEMMs with these
+  # splits (o-projection, cross-attention output, FFN out): 2 kernels per layer and step
+  # fewer (deviceless; not yet timed on a GPU).
+  action_fused_residual: bool = False
+  action_residual_splits: tuple[int, int, int] = (8, 8, 16)
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
@@ -101,6 +107,9 @@ class ModelConfig:
     if self.action_attention_impl not in (None, "xla", "cudnn", "pallas"):
       raise ValueError(f"{self.name}: action_attention_impl={self.action_attention_impl!r} "
                        "(None, 'xla', 'cudnn' or 'pallas')")
+    if len(self.action_residual_splits) != 3 or min(self.action_residual_splits) < 1:
+      raise ValueError(f"{self.name}: action_residual_splits={self.action_residual_splits} "
+                       "(o, cross o, FFN out), each >= 1")
     if len(self.decode_splits) != 2 or min(self.decode_splits) < 1:
       raise ValueError(f"{self.name}: decode_splits={self.decode_splits} (self, cross), each >= 1")
     for field in ("align_source_block", "align_target_block", "student_block"):

@@ -325,11 +325,21 @@ class WorldActionModel(nnx.Module):
     stream = blocks.Stream(e0, cos, sin, None, cache["ctx_len"])
     x_a = self.action_tokens(actions_BTA, cache["action_mask"])
 
-    def layer(blk, xa, xs):
-      k, v, ck, cv = xs
-      return blocks.action_block(blk.action, xa, stream, (k, v), (ck, cv), cfg)
+    block = blocks.fused_action_block if cfg.action_fused_residual else blocks.action_block
 
-    x_a, kv = self._layer_loop(layer, x_a, (*kv, cache["ctx_k"], cache["ctx_v"]))
+    def layer(blk, carry, xs):
+      k, v, ck, cv = xs
+      return block(blk.action, carry, stream, (k, v), (ck, cv), cfg)
+
+    xs = (*kv, cache["ctx_k"], cache["ctx_v"])
+    if cfg.action_fused_residual:
+      b, l, _ = x_a.shape
+      unstacked = isinstance(self.blocks, nnx.List)  # a Python loop: no zeros to carry in
+      pending = (None,) * 3 if unstacked else blocks.no_pending(cfg, b * l)
+      (x_a, pending), kv = self._layer_loop(layer, (x_a, pending), xs)
+      x_a = blocks.apply_pending(x_a, pending, e0)
+    else:
+      x_a, kv = self._layer_loop(layer, x_a, xs)
     return self.action_head(x_a, e), kv
 
 
