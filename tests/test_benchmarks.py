@@ -155,15 +155,20 @@ def test_deviceless_gpu_kernel_count_of_the_action_loop(tmp_path):
   out = tmp_path / "kc.jsonl"
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   subprocess.run([sys.executable, "-m", "experiments.kernel_count", "--preset", "tiny",
-                  "--out", str(out)], check=True, env=env, timeout=600,
-                 cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-  row = json.loads(out.read_text().splitlines()[-1])
+                  "--variants", "", "fused=1", "--out", str(out)], check=True, env=env,
+                 timeout=900, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  row, fused = (json.loads(l) for l in out.read_text().splitlines()[-2:])
   layers = configs.get("tiny").num_layers
   loop = row["loop"]
   assert loop["loop0_kernels"] <= 25 * layers
   reductions = sum(n for k, n in loop["loop0_families"].items() if k.startswith("input_reduce"))
   assert reductions == layers
   assert row["plan"]["loop0_kernels"] == loop["loop0_kernels"]
+  # The fused residual: 3 kernels a layer (the first layer's adaLN stays XLA's), and at
+  # least one kernel a layer fewer in all.
+  kernels = fused["loop"]["loop0_families"]
+  assert sum(n for k, n in kernels.items() if k.startswith("custom-call")) == 3 * layers - 1
+  assert fused["loop"]["loop0_kernels"] <= loop["loop0_kernels"] - layers
 
 
 def test_thunk_bench_separates_static_thunks_from_executed_kernels():
