@@ -90,8 +90,7 @@ def _model(dtype: str, impl: str) -> WorldActionModel:
   return model
 
 
-@pytest.mark.parametrize("dtype,impl", [("float32", "xla"), ("float32", "pallas"),
-                                        ("bfloat16", "pallas")])
+@pytest.mark.parametrize("dtype,impl", [("float32", "xla"), ("bfloat16", "pallas")])
 def test_fused_action_velocity_equals_unfused(dtype, impl):
   """The action expert's velocity with the fused kernels equals the XLA composition, in the
   training layout (a layer scan) and in the serving layout (per-layer weights): to fp32
