@@ -267,12 +267,11 @@ def fused_action_block(block: DiTBlock, carry, action: Stream, slots_kv, ctx_kv,
                        cfg: ModelConfig):
   """`action_block` with each residual add and the norm after it as one kernel
   (`wam_jax.residual_norm`; `cfg.action_fused_residual`). carry = (x_a, pending): the
-  previous layer's FFN output as split-K partials, bias and modulation table (its gate is
-  row 5), added here together
-  with this layer's adaLN 1 (`no_pending` before the first layer, `apply_pending` after the
-  last). Same math as `action_block`, rounded differently: the projections' outputs stay
-  fp32 (there: bf16 before the gate)."""
-  x_BLD, (p, bias, gate) = carry
+  previous layer's FFN output as split-K partials, its bias and its modulation table (the
+  gate is row 5), added here with this layer's adaLN 1 (`no_pending` or Nones before the
+  first layer, `apply_pending` after the last). Same math as `action_block`, rounded
+  differently: the projections' outputs stay fp32 (there: bf16 before the gate)."""
+  x_BLD, (p, bias, table_prev) = carry
   b, l, d = x_BLD.shape
   if action.e0.shape[1] != l:
     raise ValueError(f"fused residual: {action.e0.shape[1]} time segments for {l} tokens "
@@ -290,8 +289,9 @@ def fused_action_block(block: DiTBlock, carry, action: Stream, slots_kv, ctx_kv,
     x = x_BLD.reshape(b * l, d).astype(jnp.float32)
     h = layers.adaln(x[None], row(0).value()[None], row(1).value()[None], block.eps)[0]
   else:
-    x, h = residual_norm.apply(p, bias, x_BLD.reshape(b * l, d), residual_norm.Rows(gate, 5, e0),
-                               row(1, True), row(0), block.eps, cfg.dtype)
+    x, h = residual_norm.apply(p, bias, x_BLD.reshape(b * l, d),
+                               residual_norm.Rows(table_prev, 5, e0), row(1, True), row(0),
+                               block.eps, cfg.dtype)
   o, slots_kv = _action_self_attention(block, h.reshape(b, l, d), action, slots_kv, cfg)
   n3 = block.norm3
   x, h = norm(split(o, block.self_attn.o, j_o), block.self_attn.o, x, row(2),
