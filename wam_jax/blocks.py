@@ -259,8 +259,8 @@ def apply_pending(x_BLD, pending, e0_BL6D):
   """The last layer's FFN residual (`fused_action_block` leaves it to the next layer)."""
   p_JMD, bias_D, table_6D = pending
   b, l, d = x_BLD.shape
-  gate = residual_norm.Rows(table_6D, 5, e0_BL6D.reshape(b * l, 6, d)).value()
-  return x_BLD + ((p_JMD.sum(0) + bias_D.astype(jnp.float32)) * gate).reshape(b, l, d)
+  gate = residual_norm.Rows(table_6D, 5, e0_BL6D.reshape(b * l, 6, d))
+  return residual_norm.residual(p_JMD, bias_D, x_BLD.reshape(b * l, d), gate).reshape(b, l, d)
 
 
 def fused_action_block(block: DiTBlock, carry, action: Stream, slots_kv, ctx_kv,

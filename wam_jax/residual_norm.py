@@ -25,6 +25,8 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
+from wam_jax import layers
+
 
 def partials(x_MI: jax.Array, kernel_ID: jax.Array, splits: int, dtype) -> jax.Array:
   """x @ kernel as `splits` partial products over slices of I: [J, M, D] fp32 (one batched
@@ -64,14 +66,17 @@ class Rows:
     return v + 1.0 if self.one else v
 
 
+def residual(p_JMD, bias_D, x_MD, gate: Rows | None) -> jax.Array:
+  """x + g * (sum_j P_j + b) in jnp, fp32 [M, D]: the kernel's first half."""
+  y = p_JMD.sum(0) + bias_D.astype(jnp.float32)
+  return x_MD.astype(jnp.float32) + (y if gate is None else y * gate.value())
+
+
 def reference(p_JMD, bias_D, x_MD, gate: Rows | None, scale: Rows, shift: Rows, eps: float,
               dtype):
   """The kernel's math in jnp: (y [M, D] fp32, h [M, D] `dtype`)."""
-  y = p_JMD.sum(0) + bias_D.astype(jnp.float32)
-  y = x_MD.astype(jnp.float32) + (y if gate is None else y * gate.value())
-  mean = y.mean(-1, keepdims=True)
-  n = (y - mean) * jax.lax.rsqrt(jnp.square(y - mean).mean(-1, keepdims=True) + eps)
-  return y, (n * scale.value() + shift.value()).astype(dtype)
+  y = residual(p_JMD, bias_D, x_MD, gate)
+  return y, (layers.layer_norm(y, eps) * scale.value() + shift.value()).astype(dtype)
 
 
 def supports(p_JMD) -> str | None:
