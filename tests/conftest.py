@@ -1,9 +1,23 @@
-"""Test-wide settings: fast XLA CPU compiles, shared tiny fp32 model and batch."""
+"""Test-wide settings: fast XLA CPU compiles (and a shared compilation cache), shared tiny fp32
+model and batch."""
 
+import atexit
 import os
+import shutil
+import tempfile
 
 # LLVM optimisation barely matters for test-size programs but halves compile time on 2 cores.
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
+# One persistent compilation cache per test session, inherited by the tests' subprocesses:
+# many tests and processes compile the same tiny programs (the train step, each parameter
+# initialiser), and a hit loads the executable instead (2 cores: the tiny train step's
+# compile 19 -> 3 s, a fresh process's model construction 11 -> 4 s). Every entry is kept,
+# however quick its compile: most of the construction time is ~100 small ones.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE = tempfile.mkdtemp(prefix="wam-jax-xla-")
+  atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import jax
 import jax.numpy as jnp
