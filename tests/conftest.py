@@ -8,7 +8,8 @@ import tempfile
 
 # LLVM optimisation barely matters for test-size programs but halves compile time on 2 cores.
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
-# One persistent compilation cache per test session, inherited by the tests' subprocesses:
+# One persistent compilation cache per test run, made by pytest's main process before the
+# xdist workers start, so they and the tests' subprocesses all inherit it:
 # many tests and processes compile the same tiny programs (the train step, each parameter
 # initialiser), and a hit loads the executable instead (2 cores: the tiny train step's
 # compile 19 -> 3 s, a fresh process's model construction 11 -> 4 s). Every entry is kept,
