@@ -52,6 +52,10 @@ class Args:
   variants: tuple[str, ...] = ("",)  # e.g. "unroll=30 flow_unroll=1 xla_gpu_graph_min_graph_size=1"
   trace: str | None = None  # profile every variant into this folder
   keep_traces: str | None = None  # copy each variant's `plan` trace here (with --trace)
+  # Compile and time `Planner.plan` alone: one compile a variant instead of four (~half the
+  # device time), for a short device call; the prefill/loop split, its checks and the
+  # trace are skipped.
+  plan_only: bool = False
 
 
 def pct(xs, q):
@@ -114,9 +118,51 @@ def aot(jitted, *args):
   return compiled, time.perf_counter() - t0
 
 
+def floors(a: Args, vcfg, layout: dict) -> dict:
+  """Each part's floor: bf16 weight bytes over the copy bandwidth or FLOPs over the matmul
+  rate, whichever is larger."""
+  counts = count_params(vcfg)
+  nbytes = {k: 2 * counts[k] for k in ("video_expert", "action_expert")}  # bf16 weights
+  pf = flops.prefill_flops(vcfg, instruction_cached=layout["instruction"])
+  sf = flops.action_step_flops(vcfg)
+  floor_pre = max(nbytes["video_expert"] / a.bandwidth, pf / a.peak)
+  floor_step = max(nbytes["action_expert"] / a.bandwidth, sf / a.peak)
+  return {"floor_prefill_ms": round(1e3 * floor_pre, 2), "floor_step_ms": round(1e3 * floor_step, 3),
+          "floor_total_ms": round(1e3 * (floor_pre + a.steps * floor_step), 2)}
+
+
+def rel(x, y) -> float:
+  return float(np.linalg.norm(x - y) / max(np.linalg.norm(y), 1e-12))
+
+
+def time_plan_only(a: Args, planner, vcfg, layout: dict, obs_pair, variant: str) -> dict:
+  """`plan` alone: its p50/p99 on alternating observations, on the same ones, and its chunk
+  (for `actions_rel_err_vs_first`, against the first variant's loop on the same noise)."""
+  obs, obs2 = obs_pair
+  w, key, n0 = planner.leaves, jax.random.key, jnp.int32(0)
+  ins = planner.instruction(obs["t5_embedding"]) if layout["instruction"] else None
+  plan_c, c_plan = aot(planner._plan, w, obs, ins, key(0), None, n0)
+
+  def call(i):
+    o = obs if i % 2 else obs2
+    t0 = time.perf_counter(); jax.block_until_ready(plan_c(w, o, ins, key(i), None, n0))
+    t1 = time.perf_counter(); jax.block_until_ready(plan_c(w, o, ins, key(i), None, n0))
+    return t1 - t0, time.perf_counter() - t1
+
+  t_plan, t_replan = np.array([call(i) for i in range(a.calls + 5)][5:]).T
+  got = [np.asarray(plan_c(w, o, ins, key(0), None, n0), np.float32) for o in obs_pair]
+  return {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps, "variant": variant,
+          "plan_only": True, "plan_ms_p50": pct(t_plan, 50), "plan_ms_p99": pct(t_plan, 99),
+          "plan_same_obs_ms_p50": pct(t_replan, 50), "plan_obs_change_rel": rel(*got),
+          **floors(a, vcfg, layout), "compile_plan_s": round(c_plan, 1),
+          "hlo_plan": trace_summary.hlo_stats(plan_c), "actions": got[0]}
+
+
 def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | None) -> dict:
   overrides, layout, options = parse_variant(variant)
   vcfg, planner, one = build_variant(cfg, params, overrides, layout, a.steps, options)
+  if a.plan_only:
+    return time_plan_only(a, planner, vcfg, layout, obs_pair, variant)
   obs, obs2 = obs_pair
   w, key, n0 = planner.leaves, jax.random.key, jnp.int32(0)
   # The episode's instruction K/V, once, outside the timed calls.
@@ -155,14 +201,7 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
   got = [np.asarray(plan_c(w, o, ins, key(7), None, n0), np.float32) for o in obs_pair]
   want = [np.asarray(samp_c(w, pre_c(w, o, ins), key(7), None, n0), np.float32)
           for o in obs_pair]
-  rel = lambda x, y: float(np.linalg.norm(x - y) / max(np.linalg.norm(y), 1e-12))
   plan_err, obs_change = max(map(rel, got, want)), rel(*got)
-  counts = count_params(vcfg)
-  nbytes = {k: 2 * counts[k] for k in ("video_expert", "action_expert")}  # bf16 weights
-  pf = flops.prefill_flops(vcfg, instruction_cached=layout["instruction"])
-  sf = flops.action_step_flops(vcfg)
-  floor_pre = max(nbytes["video_expert"] / a.bandwidth, pf / a.peak)
-  floor_step = max(nbytes["action_expert"] / a.bandwidth, sf / a.peak)
   res = {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps, "variant": variant,
          "prefill_ms_p50": pct(t_pre, 50), "prefill_ms_p99": pct(t_pre, 99),
          "loop_ms_p50": pct(t_samp, 50), "loop_ms_p99": pct(t_samp, 99),
@@ -172,9 +211,7 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
          "plan_ms_p50": pct(t_plan, 50), "plan_ms_p99": pct(t_plan, 99),
          "plan_same_obs_ms_p50": pct(t_replan, 50), "pipelined_ms_p50": pct(t_piped, 50),
          "plan_vs_split_rel_err": plan_err, "plan_obs_change_rel": obs_change,
-         "floor_prefill_ms": round(1e3 * floor_pre, 2), "floor_step_ms": round(1e3 * floor_step, 3),
-         "floor_total_ms": round(1e3 * (floor_pre + a.steps * floor_step), 2),
-         "compile_prefill_s": round(c_pre, 1), "compile_loop_s": round(c_samp, 1),
+         **floors(a, vcfg, layout), "compile_prefill_s": round(c_pre, 1), "compile_loop_s": round(c_samp, 1),
          "compile_plan_s": round(c_plan, 1),
          "hlo_prefill": trace_summary.hlo_stats(pre_c), "hlo_loop": trace_summary.hlo_stats(samp_c),
          "actions": actions}

@@ -73,7 +73,8 @@ nmodes=${#proc_flags[@]}
 # Each process-wide flag gets MODE_S seconds over the first MODE_N variants, after the main run.
 reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-120} + 5 ))
 # BENCH_ARGS: more bench_infer arguments (a CPU smoke run of this script: "--preset tiny
-# --impl xla --steps 2").
+# --impl xla --steps 2"; a short call: "--plan_only", `plan` compiled and timed alone, about
+# half the time a variant, no trace).
 step $(( deadline - $(date +%s) - reserve )) python -m experiments.bench_infer \
   --calls ${CALLS:-40} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/results.jsonl" --variants "$@"
 for f in "${proc_flags[@]}"; do

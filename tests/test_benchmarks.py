@@ -45,6 +45,14 @@ def test_bench_scripts_run_on_tiny(tmp_path):
   # Serving layout: no layer loops left either; every variant computes the same actions.
   assert rows[2]["hlo_prefill"]["whiles"] == 0 and rows[2]["hlo_loop"]["whiles"] == 2
   assert all(r["actions_rel_err_vs_first"] < 1e-5 for r in rows)
+  # `plan` alone (a short device call): one compile a variant; the layouts still agree.
+  plans = bench_infer.main(bench_infer.Args(preset="tiny", impl="xla", calls=3, steps=4,
+                                            variants=("serve=1 instruction=1", ""), plan_only=True))
+  for p, full in zip(plans, (rows[2], rows[0])):
+    assert p["plan_only"] and p["plan_ms_p50"] > 0 and "loop_ms_p50" not in p
+    assert p["floor_total_ms"] == full["floor_total_ms"]
+    assert p["plan_obs_change_rel"] > 1e-3  # the two observations give different chunks
+  assert plans[1]["actions_rel_err_vs_first"] < 1e-5
 
 
 def test_variant_parsing():
