@@ -127,7 +127,8 @@ def floors(a: Args, vcfg, layout: dict) -> dict:
   sf = flops.action_step_flops(vcfg)
   floor_pre = max(nbytes["video_expert"] / a.bandwidth, pf / a.peak)
   floor_step = max(nbytes["action_expert"] / a.bandwidth, sf / a.peak)
-  return {"floor_prefill_ms": round(1e3 * floor_pre, 2), "floor_step_ms": round(1e3 * floor_step, 3),
+  return {"floor_prefill_ms": round(1e3 * floor_pre, 2),
+          "floor_step_ms": round(1e3 * floor_step, 3),
           "floor_total_ms": round(1e3 * (floor_pre + a.steps * floor_step), 2)}
 
 
@@ -137,7 +138,7 @@ def rel(x, y) -> float:
 
 def time_plan_only(a: Args, planner, vcfg, layout: dict, obs_pair, variant: str) -> dict:
   """`plan` alone: its p50/p99 on alternating observations, on the same ones, and its chunk
-  (for `actions_rel_err_vs_first`, against the first variant's loop on the same noise)."""
+  on the full run's noise key (for `actions_rel_err_vs_first`: the first variant's chunk)."""
   obs, obs2 = obs_pair
   w, key, n0 = planner.leaves, jax.random.key, jnp.int32(0)
   ins = planner.instruction(obs["t5_embedding"]) if layout["instruction"] else None
@@ -211,8 +212,8 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
          "plan_ms_p50": pct(t_plan, 50), "plan_ms_p99": pct(t_plan, 99),
          "plan_same_obs_ms_p50": pct(t_replan, 50), "pipelined_ms_p50": pct(t_piped, 50),
          "plan_vs_split_rel_err": plan_err, "plan_obs_change_rel": obs_change,
-         **floors(a, vcfg, layout), "compile_prefill_s": round(c_pre, 1), "compile_loop_s": round(c_samp, 1),
-         "compile_plan_s": round(c_plan, 1),
+         **floors(a, vcfg, layout), "compile_prefill_s": round(c_pre, 1),
+         "compile_loop_s": round(c_samp, 1), "compile_plan_s": round(c_plan, 1),
          "hlo_prefill": trace_summary.hlo_stats(pre_c), "hlo_loop": trace_summary.hlo_stats(samp_c),
          "actions": actions}
   if trace_dir:
