@@ -136,13 +136,11 @@ def rel(x, y) -> float:
   return float(np.linalg.norm(x - y) / max(np.linalg.norm(y), 1e-12))
 
 
-def time_plan_only(a: Args, planner, vcfg, layout: dict, obs_pair, variant: str) -> dict:
+def time_plan_only(a: Args, plan_c, w, ins, obs_pair, row: dict) -> dict:
   """`plan` alone: its p50/p99 on alternating observations, on the same ones, and its chunk
   on the full run's noise key (for `actions_rel_err_vs_first`: the first variant's chunk)."""
   obs, obs2 = obs_pair
-  w, key, n0 = planner.leaves, jax.random.key, jnp.int32(0)
-  ins = planner.instruction(obs["t5_embedding"]) if layout["instruction"] else None
-  plan_c, c_plan = aot(planner._plan, w, obs, ins, key(0), None, n0)
+  key, n0 = jax.random.key, jnp.int32(0)
 
   def call(i):
     o = obs if i % 2 else obs2
@@ -152,27 +150,28 @@ def time_plan_only(a: Args, planner, vcfg, layout: dict, obs_pair, variant: str)
 
   t_plan, t_replan = np.array([call(i) for i in range(a.calls + 5)][5:]).T
   got = [np.asarray(plan_c(w, o, ins, key(0), None, n0), np.float32) for o in obs_pair]
-  return {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps, "variant": variant,
-          "plan_only": True, "plan_ms_p50": pct(t_plan, 50), "plan_ms_p99": pct(t_plan, 99),
-          "plan_same_obs_ms_p50": pct(t_replan, 50), "plan_obs_change_rel": rel(*got),
-          **floors(a, vcfg, layout), "compile_plan_s": round(c_plan, 1),
-          "hlo_plan": trace_summary.hlo_stats(plan_c), "actions": got[0]}
+  return {**row, "plan_only": True, "plan_ms_p50": pct(t_plan, 50),
+          "plan_ms_p99": pct(t_plan, 99), "plan_same_obs_ms_p50": pct(t_replan, 50),
+          "plan_obs_change_rel": rel(*got), "hlo_plan": trace_summary.hlo_stats(plan_c),
+          "actions": got[0]}
 
 
 def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | None) -> dict:
   overrides, layout, options = parse_variant(variant)
   vcfg, planner, one = build_variant(cfg, params, overrides, layout, a.steps, options)
-  if a.plan_only:
-    return time_plan_only(a, planner, vcfg, layout, obs_pair, variant)
   obs, obs2 = obs_pair
   w, key, n0 = planner.leaves, jax.random.key, jnp.int32(0)
   # The episode's instruction K/V, once, outside the timed calls.
   ins = planner.instruction(obs["t5_embedding"]) if layout["instruction"] else None
+  plan_c, c_plan = aot(planner._plan, w, obs, ins, key(0), None, n0)
+  row = {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps, "variant": variant,
+         **floors(a, vcfg, layout), "compile_plan_s": round(c_plan, 1)}
+  if a.plan_only:
+    return time_plan_only(a, plan_c, w, ins, obs_pair, row)
   pre_c, c_pre = aot(planner._prefill, w, obs, ins)
   cache = pre_c(w, obs, ins)
   samp_c, c_samp = aot(planner._sample, w, cache, key(0), None, n0)
   one_c, _ = aot(one._sample, w, cache, key(0), None, n0)
-  plan_c, c_plan = aot(planner._plan, w, obs, ins, key(0), None, n0)
   actions = np.asarray(samp_c(w, cache, key(0), None, n0), np.float32)
 
   def call(i):
@@ -203,8 +202,7 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
   want = [np.asarray(samp_c(w, pre_c(w, o, ins), key(7), None, n0), np.float32)
           for o in obs_pair]
   plan_err, obs_change = max(map(rel, got, want)), rel(*got)
-  res = {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps, "variant": variant,
-         "prefill_ms_p50": pct(t_pre, 50), "prefill_ms_p99": pct(t_pre, 99),
+  res = {**row, "prefill_ms_p50": pct(t_pre, 50), "prefill_ms_p99": pct(t_pre, 99),
          "loop_ms_p50": pct(t_samp, 50), "loop_ms_p99": pct(t_samp, 99),
          "one_step_call_ms_p50": pct(t_one, 50), "loop_same_cache_ms_p50": pct(t_same, 50),
          "per_step_ms": round((pct(t_samp, 50) - pct(t_one, 50)) / max(a.steps - 1, 1), 3),
@@ -212,8 +210,7 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
          "plan_ms_p50": pct(t_plan, 50), "plan_ms_p99": pct(t_plan, 99),
          "plan_same_obs_ms_p50": pct(t_replan, 50), "pipelined_ms_p50": pct(t_piped, 50),
          "plan_vs_split_rel_err": plan_err, "plan_obs_change_rel": obs_change,
-         **floors(a, vcfg, layout), "compile_prefill_s": round(c_pre, 1),
-         "compile_loop_s": round(c_samp, 1), "compile_plan_s": round(c_plan, 1),
+         "compile_prefill_s": round(c_pre, 1), "compile_loop_s": round(c_samp, 1),
          "hlo_prefill": trace_summary.hlo_stats(pre_c), "hlo_loop": trace_summary.hlo_stats(samp_c),
          "actions": actions}
   if trace_dir:
