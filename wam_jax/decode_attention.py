@@ -81,10 +81,13 @@ def supports(q_BLHK, *k_BSHK, k_splits: int = 1, rope: bool = False) -> str | No
 def pair_swap(d: int, dtype=jnp.bfloat16) -> jax.Array:
   """[d, d] with x @ P = (-x_1, x_0, -x_3, x_2, ...): the rotation's partner channels as one
   small MMA (each output one input times +-1, exact in any float type) — no strided loads
-  (which halved the kernel's speed on an H100) and no interleaving on chip."""
-  i, j = np.arange(d)[:, None], np.arange(d)[None, :]
-  return jnp.asarray(np.where((i % 2 == 0) & (j == i + 1), 1.0,
-                              np.where((i % 2 == 1) & (j == i - 1), -1.0, 0.0)), dtype)
+  (which halved the kernel's speed on an H100) and no interleaving on chip. Built from iotas,
+  so inside the kernel it is made in registers: a [128, 128] operand loaded by every program
+  would be 32 KB a program, as many bytes as its 64 keys' K and V."""
+  i = jax.lax.broadcasted_iota(jnp.int32, (d, d), 0)
+  j = jax.lax.broadcasted_iota(jnp.int32, (d, d), 1)
+  odd = i % 2
+  return jnp.where(j == i + 1 - 2 * odd, 1 - 2 * odd, 0).astype(dtype)
 
 
 def _per_pair(t, l: int, d: int):
@@ -107,16 +110,17 @@ def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count):
   """One (batch, head, key split) program: online softmax over its keys, set by set.
 
   `rotary`: q and the last set's keys (one per query) arrive unrotated, with the queries'
-  cos/sin tables repeated per channel pair and the pair-swap matrix, and are rotated here."""
+  cos/sin tables repeated per channel pair, and are rotated here by a pair-swap MMA."""
   q_ref, kv_refs = refs[0], refs[1:1 + 2 * num_sets]
   rest = list(refs[1 + 2 * num_sets:])
   len_ref = rest.pop(0) if masked else None
-  cos_ref, sin_ref, swap_ref = (rest.pop(0), rest.pop(0), rest.pop(0)) if rotary else [None] * 3
+  cos_ref, sin_ref = (rest.pop(0), rest.pop(0)) if rotary else (None, None)
   o_ref, *stat_refs = rest
   l, d = q_ref.shape
   q_LK = q_ref[...]
+  swap_KK = pair_swap(d, q_LK.dtype) if rotary else None
   if rotary:
-    q_LK = _rotate(q_LK, swap_ref[...], cos_ref[...], sin_ref[...])
+    q_LK = _rotate(q_LK, swap_KK, cos_ref[...], sin_ref[...])
   carry = (jnp.zeros((l, d), jnp.float32), jnp.full((l,), _NEG, jnp.float32),
            jnp.zeros((l,), jnp.float32))
   split = pl.program_id(2)
@@ -132,7 +136,7 @@ def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count):
       rows = pl.ds(i * block, block)
       k_SK = k_ref[rows, :]
       if own:
-        k_SK = _rotate(k_SK, swap_ref[...], cos_ref[rows, :], sin_ref[rows, :])
+        k_SK = _rotate(k_SK, swap_KK, cos_ref[rows, :], sin_ref[rows, :])
       logits_LS = jnp.einsum("lk,sk->ls", q_LK, k_SK, preferred_element_type=jnp.float32) * scale
       if len_ref is not None:
         key_S = start + i * block + jnp.arange(block)
@@ -225,9 +229,8 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
     in_specs.append(pl.BlockSpec((None,), lambda bi, hi, j: (bi,)))
     args.append(lengths)
   if rope is not None:
-    in_specs += [pl.BlockSpec((l, d), lambda bi, hi, j: (0, 0))] * 2 + [
-        pl.BlockSpec((d, d), lambda bi, hi, j: (0, 0))]
-    args += [_per_pair(t, l, d) for t in rope] + [pair_swap(d, q_src.dtype)]
+    in_specs += [pl.BlockSpec((l, d), lambda bi, hi, j: (0, 0))] * 2
+    args += [_per_pair(t, l, d) for t in rope]
   dtype = q_src.dtype
   if k_splits == 1:
     out_shape = [jax.ShapeDtypeStruct((b, l, h, d), dtype)]
