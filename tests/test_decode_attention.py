@@ -79,8 +79,9 @@ def test_two_key_sets_equal_attention_over_their_concatenation(k_splits):
 @pytest.mark.parametrize("k_splits", [1, 3])
 def test_rotary_in_kernel_equals_rotating_first(k_splits):
   """q and the own keys unrotated with the queries' tables: the kernel rotates them on chip
-  (a pair-swap MMA) and must equal `rope.apply` then attention; the cached keys are taken as
-  already rotated. The XLA fallback of `cached_attention` rotates the same way."""
+  (pairs split and joined in registers) and must equal `rope.apply` then attention; the
+  cached keys are taken as already rotated. The XLA fallback of `cached_attention` rotates
+  the same way."""
   q, kp, vp = _qkv(s=96)
   _, ko, vo = _qkv(s=32, seed=1)
   qk = jnp.stack([q, ko], axis=2)
@@ -96,9 +97,9 @@ def test_rotary_in_kernel_equals_rotating_first(k_splits):
   assert float(jnp.abs(out - attention.cached_attention((qk, 0), (kp, vp), ((qk, 1), vo),
                                                         "xla")).max()) > 1e-2  # rope matters
   assert "one key per query" in decode_attention.supports(q, kp, rope=True)
-  x = jnp.arange(8.0)[None] + 1
-  np.testing.assert_array_equal(x @ decode_attention.pair_swap(8, jnp.float32),
-                                [[-2, 1, -4, 3, -6, 5, -8, 7]])
+  x = jax.random.normal(jax.random.key(2), (32, 128))  # the tile rotation: Wan's, bit for bit
+  np.testing.assert_array_equal(decode_attention._rotate(x, cos, sin),
+                                rope.apply(x[None, :, None], cos, sin)[0, :, 0])
 
 
 def test_bf16_kernel_stays_within_bf16_tolerance():

@@ -78,39 +78,23 @@ def supports(q_BLHK, *k_BSHK, k_splits: int = 1, rope: bool = False) -> str | No
   return None
 
 
-def pair_swap(d: int, dtype=jnp.bfloat16) -> jax.Array:
-  """[d, d] with x @ P = (-x_1, x_0, -x_3, x_2, ...): the rotation's partner channels as one
-  small MMA (each output one input times +-1, exact in any float type) — no strided loads
-  (which halved the kernel's speed on an H100) and no interleaving on chip. Built from iotas,
-  so inside the kernel it is made in registers: a [128, 128] operand loaded by every program
-  would be 32 KB a program, as many bytes as its 64 keys' K and V."""
-  i = jax.lax.broadcasted_iota(jnp.int32, (d, d), 0)
-  j = jax.lax.broadcasted_iota(jnp.int32, (d, d), 1)
-  odd = i % 2
-  return jnp.where(j == i + 1 - 2 * odd, 1 - 2 * odd, 0).astype(dtype)
-
-
-def _per_pair(t, l: int, d: int):
-  """A cos or sin table [L, K/2] repeated per channel pair, [L, K], fp32 (host tables stay
-  numpy: constants of the program, not a kernel per call)."""
-  xp = np if isinstance(t, np.ndarray) else jnp
-  return xp.repeat(xp.asarray(t, np.float32).reshape(l, d // 2), 2, axis=1)
-
-
-def _rotate(x_LK, swap_KK, cos_LK, sin_LK):
-  """`rope.apply` on a tile: x * cos + swap(x) * sin per channel (tables repeated per pair),
-  in fp32, back in x's dtype."""
-  fp32 = x_LK.dtype == jnp.float32  # fp32 tiles: no TF32 rounding of the partners
-  partner = jnp.dot(x_LK, swap_KK, preferred_element_type=jnp.float32,
-                    precision=jax.lax.Precision.HIGHEST if fp32 else None)
-  return (x_LK.astype(jnp.float32) * cos_LK + partner * sin_LK).astype(x_LK.dtype)
+def _rotate(x_LK, cos_LJ, sin_LJ):
+  """`rope.apply` on a tile, in fp32, back in x's dtype: each channel pair (x_2j, x_2j+1) is
+  split apart in registers (`unstack` of a trailing 2, Triton's split/join), rotated by its
+  [L, K/2] cos/sin and joined again: contiguous loads (strided ones halved the kernel's
+  speed on an H100), no pair-swap MMA and its [K, K] operand, and half-size tables."""
+  l, d = x_LK.shape
+  even_LJ, odd_LJ = jax.lax.unstack(x_LK.astype(jnp.float32).reshape(l, d // 2, 2), axis=2)
+  rotated = jax.lax.stack([even_LJ * cos_LJ - odd_LJ * sin_LJ,
+                           odd_LJ * cos_LJ + even_LJ * sin_LJ], axis=2)
+  return rotated.reshape(l, d).astype(x_LK.dtype)
 
 
 def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count):
   """One (batch, head, key split) program: online softmax over its keys, set by set.
 
   `rotary`: q and the last set's keys (one per query) arrive unrotated, with the queries'
-  cos/sin tables repeated per channel pair, and are rotated here by a pair-swap MMA."""
+  [L, K/2] cos/sin tables, and are rotated here."""
   q_ref, kv_refs = refs[0], refs[1:1 + 2 * num_sets]
   rest = list(refs[1 + 2 * num_sets:])
   len_ref = rest.pop(0) if masked else None
@@ -118,9 +102,8 @@ def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count):
   o_ref, *stat_refs = rest
   l, d = q_ref.shape
   q_LK = q_ref[...]
-  swap_KK = pair_swap(d, q_LK.dtype) if rotary else None
   if rotary:
-    q_LK = _rotate(q_LK, swap_KK, cos_ref[...], sin_ref[...])
+    q_LK = _rotate(q_LK, cos_ref[...], sin_ref[...])
   carry = (jnp.zeros((l, d), jnp.float32), jnp.full((l,), _NEG, jnp.float32),
            jnp.zeros((l,), jnp.float32))
   split = pl.program_id(2)
@@ -136,7 +119,7 @@ def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count):
       rows = pl.ds(i * block, block)
       k_SK = k_ref[rows, :]
       if own:
-        k_SK = _rotate(k_SK, swap_KK, cos_ref[rows, :], sin_ref[rows, :])
+        k_SK = _rotate(k_SK, cos_ref[rows, :], sin_ref[rows, :])
       logits_LS = jnp.einsum("lk,sk->ls", q_LK, k_SK, preferred_element_type=jnp.float32) * scale
       if len_ref is not None:
         key_S = start + i * block + jnp.arange(block)
@@ -229,8 +212,9 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
     in_specs.append(pl.BlockSpec((None,), lambda bi, hi, j: (bi,)))
     args.append(lengths)
   if rope is not None:
-    in_specs += [pl.BlockSpec((l, d), lambda bi, hi, j: (0, 0))] * 2
-    args += [_per_pair(t, l, d) for t in rope]
+    in_specs += [pl.BlockSpec((l, d // 2), lambda bi, hi, j: (0, 0))] * 2
+    # Host tables stay numpy: constants of the program, not a kernel per call.
+    args += [t.reshape(l, d // 2).astype(np.float32) for t in rope]
   dtype = q_src.dtype
   if k_splits == 1:
     out_shape = [jax.ShapeDtypeStruct((b, l, h, d), dtype)]
