@@ -24,10 +24,10 @@ python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
 # Variants are the script's arguments. By default, in order of what they can decide
 # (session 8, H100: XLA loop plan 35.5 ms; Pallas with key splits 6,11 34.7, ~5 ms of each
-# not kernel time): the Pallas loop with splits (its rotation now a pair-swap MMA); the same
-# traced with graphs on (what the host runs in the ~4 ms stall after each program's first
-# kernels); the splits merged by a Pallas kernel and the residual adds fused into the norms
-# (612 -> 494 kernels a step, deviceless), then the merge alone (552);
+# not kernel time): the Pallas loop with splits (its rotation now pairs split and joined in
+# registers); the same traced with graphs on (what the host runs in the ~4 ms stall after
+# each program's first kernels); the splits merged by a Pallas kernel and the residual adds
+# fused into the norms (612 -> 494 kernels a step, deviceless), then the merge alone (552);
 # without command buffers (what graphs save or cost); the XLA loop last (the baseline on
 # this card). Contexts are full length (the Pallas cross-attention's worst case).
 if (( $# == 0 )); then
