@@ -136,19 +136,23 @@ def rel(x, y) -> float:
   return float(np.linalg.norm(x - y) / max(np.linalg.norm(y), 1e-12))
 
 
+def time_plan(plan_c, w, obs, ins, key) -> tuple[float, float]:
+  """`plan` (prefill + loop as one program: one dispatch instead of two) on fresh observation
+  buffers, then again on the same ones: only the output's (and maybe the temp's) address can
+  differ from the previous execution, so graphs need few or no updates."""
+  n0 = jnp.int32(0)
+  t0 = time.perf_counter(); jax.block_until_ready(plan_c(w, obs, ins, key, None, n0))
+  t1 = time.perf_counter(); jax.block_until_ready(plan_c(w, obs, ins, key, None, n0))
+  return t1 - t0, time.perf_counter() - t1
+
+
 def time_plan_only(a: Args, plan_c, w, ins, obs_pair, row: dict) -> dict:
   """`plan` alone: its p50/p99 on alternating observations, on the same ones, and its chunk
   on the full run's noise key (for `actions_rel_err_vs_first`: the first variant's chunk)."""
   obs, obs2 = obs_pair
   key, n0 = jax.random.key, jnp.int32(0)
-
-  def call(i):
-    o = obs if i % 2 else obs2
-    t0 = time.perf_counter(); jax.block_until_ready(plan_c(w, o, ins, key(i), None, n0))
-    t1 = time.perf_counter(); jax.block_until_ready(plan_c(w, o, ins, key(i), None, n0))
-    return t1 - t0, time.perf_counter() - t1
-
-  t_plan, t_replan = np.array([call(i) for i in range(a.calls + 5)][5:]).T
+  t_plan, t_replan = np.array([time_plan(plan_c, w, obs if i % 2 else obs2, ins, key(i))
+                               for i in range(a.calls + 5)][5:]).T
   got = [np.asarray(plan_c(w, o, ins, key(0), None, n0), np.float32) for o in obs_pair]
   return {**row, "plan_only": True, "plan_ms_p50": pct(t_plan, 50),
           "plan_ms_p99": pct(t_plan, 99), "plan_same_obs_ms_p50": pct(t_replan, 50),
@@ -182,16 +186,11 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
     # The same loop on the first call's cache (the call before used the fresh one, so its
     # buffer addresses still moved: this isolates the cache's memory state, not addresses).
     t3 = time.perf_counter(); jax.block_until_ready(samp_c(w, cache, key(i), None, n0))
-    # Prefill and loop as one program (`Planner.plan`: one dispatch instead of two).
-    t4 = time.perf_counter(); jax.block_until_ready(plan_c(w, o, ins, key(i), None, n0))
-    # Again on the same observation buffers: only the output's (and maybe the temp's)
-    # address can differ from the previous execution, so graphs need few or no updates.
-    t5 = time.perf_counter(); jax.block_until_ready(plan_c(w, o, ins, key(i), None, n0))
+    t4 = time.perf_counter(); t_plan, t_replan = time_plan(plan_c, w, o, ins, key(i))
     # Prefill and loop as two programs, dispatched back to back: does the host's start-up
     # work of the second overlap the first's kernels?
     t6 = time.perf_counter(); jax.block_until_ready(samp_c(w, pre_c(w, o, ins), key(i), None, n0))
-    return (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5,
-            time.perf_counter() - t6)
+    return (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t_plan, t_replan, time.perf_counter() - t6)
 
   times = np.array([call(i) for i in range(a.calls + 5)][5:])
   t_pre, t_samp, t_one, t_same, t_plan, t_replan, t_piped = times.T

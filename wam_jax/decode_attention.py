@@ -82,7 +82,9 @@ def _rotate(x_LK, cos_LJ, sin_LJ):
   """`rope.apply` on a tile, in fp32, back in x's dtype: each channel pair (x_2j, x_2j+1) is
   split apart in registers (`unstack` of a trailing 2, Triton's split/join), rotated by its
   [L, K/2] cos/sin and joined again: contiguous loads (strided ones halved the kernel's
-  speed on an H100), no pair-swap MMA and its [K, K] operand, and half-size tables."""
+  speed on an H100), no pair-swap MMA and its [K, K] operand, and half-size tables.
+  Not `rope.apply` itself: its pair reversal (`lax.rev`) has no Triton lowering; the test
+  holds the two equal bit for bit."""
   l, d = x_LK.shape
   even_LJ, odd_LJ = jax.lax.unstack(x_LK.astype(jnp.float32).reshape(l, d // 2, 2), axis=2)
   rotated = jax.lax.stack([even_LJ * cos_LJ - odd_LJ * sin_LJ,
