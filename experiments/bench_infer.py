@@ -63,7 +63,8 @@ def pct(xs, q):
 
 
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "loop_impl",
-                "impl", "kernel", "splits", "max_block", "merge", "fused", "rsplits", "xla_*")
+                "impl", "kernel", "splits", "max_block", "merge", "own", "fused", "rsplits",
+                "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -92,6 +93,8 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["decode_max_block"] = int(value)
     elif key == "merge":  # 1: the Pallas loop merges its key splits in a kernel of its own
       overrides["decode_merge_kernel"] = bool(int(value))
+    elif key == "own":  # 1: self-attention's own keys in a kernel program of their own
+      overrides["decode_own_split"] = bool(int(value))
     elif key == "fused":  # 1: residual adds + norms as one kernel each (`residual_norm`)
       overrides["action_fused_residual"] = bool(int(value))
     elif key == "rsplits":  # their split-K GEMMs' splits: "o,cross,ffn"

@@ -24,17 +24,19 @@ python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
 # Variants are the script's arguments. By default, in order of what they can decide
 # (session 8, H100: XLA loop plan 35.5 ms; Pallas with key splits 6,11 34.7, ~5 ms of each
-# not kernel time): the Pallas loop with splits (its rotation now pairs split and joined in
+# not kernel time; a call fits about three): every untimed kernel change at once (the splits
+# merged by a Pallas kernel, the residual adds fused into the norms: 612 -> 494 kernels a
+# step, deviceless; self-attention's own keys in a program of their own); the Pallas loop
+# with splits alone (session 8's best; its rotation now pairs split and joined in
 # registers); the same traced with graphs on (what the host runs in the ~4 ms stall after
-# each program's first kernels); the splits merged by a Pallas kernel and the residual adds
-# fused into the norms (612 -> 494 kernels a step, deviceless), then the merge alone (552);
-# without command buffers (what graphs save or cost); the XLA loop last (the baseline on
-# this card). Contexts are full length (the Pallas cross-attention's worst case).
+# each program's first kernels); merge and fusion without the own split, then the merge
+# alone (552); without command buffers (what graphs save or cost); the XLA loop last (the
+# baseline on this card). Contexts are full length (the Pallas cross-attention's worst case).
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P" "$P xla_enable_command_buffers_during_profiling=true" "$P merge=1 fused=1" \
-    "$P merge=1" "$P xla_gpu_enable_command_buffer=" "$B"
+  set -- "$P merge=1 fused=1 own=1" "$P" "$P xla_enable_command_buffers_during_profiling=true" \
+    "$P merge=1 fused=1" "$P merge=1" "$P xla_gpu_enable_command_buffer=" "$B"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations

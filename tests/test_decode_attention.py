@@ -58,26 +58,29 @@ def test_merge_kernel_equals_xla_merge(lengths):
                              rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("k_splits", [1, 3])
-def test_two_key_sets_equal_attention_over_their_concatenation(k_splits):
+SPLITS = [(1, False, False), (3, False, False), (1, True, False), (3, True, True)]
+
+
+@pytest.mark.parametrize("k_splits,own_split,merge_kernel", SPLITS)
+def test_two_key_sets_equal_attention_over_their_concatenation(k_splits, own_split, merge_kernel):
   """Cached prefix + own rows, the own rows given as planes of larger arrays (as the action
   loop passes its rope output and fused q|k|v GEMM output); split, the own set goes whole to
-  the last split."""
+  the last split or (`own_split`) to a program of its own."""
   q, kp, vp = _qkv(s=96)
   _, ko, vo = _qkv(s=32, seed=1)
   qk = jnp.stack([q, ko], axis=2)  # [B, L, 2, H, K]
   y = jnp.stack([ko * 0, ko * 0 + 5.0, vo], axis=2)  # v is plane 2; the others must not leak
   ref = jax.nn.dot_product_attention(q, jnp.concatenate([kp, ko], 1), jnp.concatenate([vp, vo], 1))
   out = decode_attention.attend((qk, 0), kp, vp, extra_kv=((qk, 1), (y, 2)), k_splits=k_splits,
-                                interpret=True)
+                                own_split=own_split, merge_kernel=merge_kernel, interpret=True)
   np.testing.assert_allclose(out, ref, rtol=2e-5, atol=2e-5)
   np.testing.assert_array_equal(decode_attention.unplane((y, 2)), vo)
   with pytest.raises(ValueError, match="plane 3"):
     decode_attention.plane((y, 3))
 
 
-@pytest.mark.parametrize("k_splits", [1, 3])
-def test_rotary_in_kernel_equals_rotating_first(k_splits):
+@pytest.mark.parametrize("k_splits,own_split,merge_kernel", SPLITS)
+def test_rotary_in_kernel_equals_rotating_first(k_splits, own_split, merge_kernel):
   """q and the own keys unrotated with the queries' tables: the kernel rotates them on chip
   (pairs split and joined in registers) and must equal `rope.apply` then attention; the
   cached keys are taken as already rotated. The XLA fallback of `cached_attention` rotates
@@ -90,7 +93,8 @@ def test_rotary_in_kernel_equals_rotating_first(k_splits):
   ref = jax.nn.dot_product_attention(rq, jnp.concatenate([kp, rk], 1),
                                      jnp.concatenate([vp, vo], 1))
   out = decode_attention.attend((qk, 0), kp, vp, extra_kv=((qk, 1), vo), rope=(cos, sin),
-                                k_splits=k_splits, interpret=True)
+                                k_splits=k_splits, own_split=own_split,
+                                merge_kernel=merge_kernel, interpret=True)
   np.testing.assert_allclose(out, ref, rtol=2e-5, atol=2e-5)
   xla = attention.cached_attention((qk, 0), (kp, vp), ((qk, 1), vo), "xla", rope=(cos, sin))
   np.testing.assert_allclose(xla, ref, rtol=2e-6, atol=2e-6)
@@ -135,17 +139,20 @@ def test_action_loop_with_pallas_attention_equals_xla():
   randomize_heads(model)
   obs = observation(example_batch(base, 2, seed=1))
   actions = {}
-  for impl, splits, merge in (("xla", (1, 1), False), ("pallas", (1, 1), False),
-                              ("pallas", (2, 1), False), ("pallas", (2, 2), True)):
+  for impl, splits, merge, own in (("xla", (1, 1), False, False),
+                                   ("pallas", (1, 1), False, False),
+                                   ("pallas", (2, 1), False, False),
+                                   ("pallas", (2, 2), True, False), ("pallas", (2, 2), True, True)):
     model.config = dataclasses.replace(base, action_attention_impl=impl, decode_splits=splits,
-                                       decode_merge_kernel=merge)
+                                       decode_merge_kernel=merge, decode_own_split=own)
     attention._FALLBACKS.clear()
     planner = inference.Planner(model, 4)
-    actions[impl, splits, merge] = planner.plan(obs, jax.random.key(2))
+    actions[impl, splits, merge, own] = planner.plan(obs, jax.random.key(2))
     assert not attention._FALLBACKS, attention._FALLBACKS  # every loop call took the kernel
-  xla = actions.pop(("xla", (1, 1), False))
+  xla = actions.pop(("xla", (1, 1), False, False))
   assert float(jnp.abs(xla).max()) > 0.5
-  for out in actions.values():  # unsplit, split (merged by XLA, then by the merge kernel)
+  for out in actions.values():  # unsplit, split (merged by XLA, by the merge kernel; own keys
+    # in a program of their own)
     np.testing.assert_allclose(out, xla, rtol=1e-4, atol=1e-4)
 
 

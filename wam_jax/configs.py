@@ -80,6 +80,9 @@ class ModelConfig:
   decode_splits: tuple[int, int] = (1, 1)
   decode_max_block: int = 64
   decode_merge_kernel: bool = False
+  # Self-attention's own keys (the step's 32 rows) in a program of their own instead of the
+  # last split's second task: the kernel's latency is one key block's (not yet timed).
+  decode_own_split: bool = False
   # The action loop's residual adds and the norms after them as one Pallas kernel each
   # (`wam_jax.residual_norm`), the projections before them as split-K GEMMs with these
   # splits (o-projection, cross-attention output, FFN out): 2 kernels per layer and step
@@ -152,7 +155,7 @@ class ModelConfig:
     """`decode_attention.attend` settings of the action loop's self- (0) or cross- (1)
     attention."""
     return {"k_splits": self.decode_splits[which], "max_block": self.decode_max_block,
-            "merge_kernel": self.decode_merge_kernel}
+            "merge_kernel": self.decode_merge_kernel, "own_split": self.decode_own_split}
 
   @property
   def action_kv_slots(self) -> bool:

@@ -7,10 +7,11 @@ with a launch gap after it (H100, session 5: ~1.6 us idle per kernel, 7 attentio
 and streams the keys in blocks with an online softmax (flash attention's recurrence), so a
 self- or cross-attention is one launch. 32 queries fill the tensor-core tiles (M >= 16) that
 a single decode query would leave idle; parallelism is batch x heads (24 self, 8 cross) and,
-when `k_splits` > 1, splits of the first key set (later sets go to the last split) merged in
-XLA (H100, session 8: 6 splits of the self-attention's 384 cached keys took it from 25 to 10 us
-a call, with the rotation then done by strided loads) or by a second kernel (`merge`: one
-launch instead of XLA's two, 60 fewer kernels per action step at 30 layers; not yet timed).
+when `k_splits` > 1, splits of the first key set (later sets go to the last split, or with
+`own_split` to a program each) merged in XLA (H100, session 8: 6 splits of the
+self-attention's 384 cached keys took it from 25 to 10 us a call, with the rotation then done
+by strided loads) or by a second kernel (`merge`: one launch instead of XLA's two, 60 fewer
+kernels per action step at 30 layers; not yet timed).
 
 The keys may come as two sets read where they lie — the cached prefix and the step's own
 rows — so the action loop writes no K/V into a joint buffer (2 kernels per layer and step);
@@ -92,11 +93,14 @@ def _rotate(x_LK, cos_LJ, sin_LJ):
   return rotated.reshape(l, d).astype(x_LK.dtype)
 
 
-def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count):
+def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count, own_split):
   """One (batch, head, key split) program: online softmax over its keys, set by set.
 
-  `rotary`: q and the last set's keys (one per query) arrive unrotated, with the queries'
-  [L, K/2] cos/sin tables, and are rotated here."""
+  The first set is split `split_count` ways; a later set is read by the last of those
+  programs or, with `own_split`, by a program of its own after them (so no program streams
+  two sets one after the other: the kernel's latency is one set's). `rotary`: q and the last
+  set's keys (one per query) arrive unrotated, with the queries' [L, K/2] cos/sin tables,
+  and are rotated here."""
   q_ref, kv_refs = refs[0], refs[1:1 + 2 * num_sets]
   rest = list(refs[1 + 2 * num_sets:])
   len_ref = rest.pop(0) if masked else None
@@ -135,7 +139,10 @@ def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count):
 
     steps = n // block if len_ref is None else jnp.clip(pl.cdiv(stop - start, block), 0, n // block)
     run = lambda carry: jax.lax.fori_loop(0, steps, body, carry)
-    if s > 0 and split_count > 1:  # by the last split only
+    if own_split:  # the first set by the first split_count programs, set s by program s + those - 1
+      mine = split < split_count if s == 0 else split == split_count + s - 1
+      carry = jax.lax.cond(mine, run, lambda carry: carry, carry)
+    elif s > 0 and split_count > 1:  # by the last split only
       carry = jax.lax.cond(split == split_count - 1, run, lambda carry: carry, carry)
     else:
       carry = run(carry)
@@ -178,7 +185,7 @@ def merge(o_BHJLK, m_BHJL, s_BHJL, dtype, *, kernel: bool = False, interpret: bo
 
 def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_kv=None, *,
            rope=None, k_splits: int = 1, max_block: int = 64, num_warps: int = 4,
-           num_stages: int = 2, merge_kernel: bool = False,
+           num_stages: int = 2, merge_kernel: bool = False, own_split: bool = False,
            interpret: bool = False) -> jax.Array:
   """softmax(q k^T / sqrt(K)) v over the first `kv_lengths_B` keys (all if None), and over
   the keys of `extra_kv` = (k, v) after them if given: [B, L, H, K]. Any operand may be a
@@ -190,6 +197,7 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
 
   A row with no valid key returns zeros (XLA's masked softmax would return the mean of v).
   `merge_kernel`: merge the key splits in a second Pallas kernel instead of XLA's two.
+  `own_split`: each later key set is a split of its own, not the last split's second task.
   """
   sets = [(k_BSHK, v_BSHK)] + ([] if extra_kv is None else [tuple(extra_kv)])
   if kv_lengths_B is not None and extra_kv is not None:
@@ -198,6 +206,8 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   if why:
     raise ValueError(f"decode attention: {why}")
   b, l, h, d = _shape(q_BLHK)
+  own_split = own_split and len(sets) > 1
+  programs = k_splits + (len(sets) - 1 if own_split else 0)  # per (batch, head)
   q_src, q_g = plane(q_BLHK)
   lengths = None if kv_lengths_B is None else kv_lengths_B.astype(jnp.int32)
   q_spec = pl.BlockSpec((None, l, None, None, d), lambda bi, hi, j: (bi, 0, q_g, hi, 0))
@@ -205,7 +215,9 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   for s, kv in enumerate(sets):
     for src, g in map(plane, kv):
       if s == 0:
-        n, index = src.shape[1] // k_splits, lambda bi, hi, j, g=g: (bi, j, g, hi, 0)
+        last = k_splits - 1  # a later set's own program reads no block of the first set
+        n, index = src.shape[1] // k_splits, lambda bi, hi, j, g=g: (
+            bi, jnp.minimum(j, last), g, hi, 0)
       else:
         n, index = src.shape[1], lambda bi, hi, j, g=g: (bi, 0, g, hi, 0)
       in_specs.append(pl.BlockSpec((None, n, None, None, d), index))
@@ -218,23 +230,24 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
     # Host tables stay numpy: constants of the program, not a kernel per call.
     args += [t.reshape(l, d // 2).astype(np.float32) for t in rope]
   dtype = q_src.dtype
-  if k_splits == 1:
+  if programs == 1:
     out_shape = [jax.ShapeDtypeStruct((b, l, h, d), dtype)]
     out_specs = [pl.BlockSpec((None, l, None, d), lambda bi, hi, j: (bi, 0, hi, 0))]
   else:
     stat_spec = pl.BlockSpec((None, None, None, l), lambda bi, hi, j: (bi, hi, j, 0))
-    out_shape = [jax.ShapeDtypeStruct((b, h, k_splits, l, d), jnp.float32)] + [
-        jax.ShapeDtypeStruct((b, h, k_splits, l), jnp.float32)] * 2
+    out_shape = [jax.ShapeDtypeStruct((b, h, programs, l, d), jnp.float32)] + [
+        jax.ShapeDtypeStruct((b, h, programs, l), jnp.float32)] * 2
     out_specs = [pl.BlockSpec((None, None, None, l, d), lambda bi, hi, j: (bi, hi, j, 0, 0)),
                  stat_spec, stat_spec]
   kernel = functools.partial(_kernel, num_sets=len(sets), masked=lengths is not None,
                              rotary=rope is not None,
-                             scale=d ** -0.5, max_block=max_block, split_count=k_splits)
+                             scale=d ** -0.5, max_block=max_block, split_count=k_splits,
+                             own_split=own_split)
   outs = pl.pallas_call(
-      kernel, grid=(b, h, k_splits), in_specs=in_specs, out_specs=out_specs,
+      kernel, grid=(b, h, programs), in_specs=in_specs, out_specs=out_specs,
       out_shape=out_shape, interpret=interpret, name="decode_attention",
       compiler_params=plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages),
   )(*args)
-  if k_splits == 1:
+  if programs == 1:
     return outs[0]
   return merge(*outs, dtype, kernel=merge_kernel, interpret=interpret)
