@@ -59,6 +59,27 @@ echo "update modes to run:" ${modes:-none}
 # SEPARATE=0 skips it.
 proc_flags=(); (( ${SEPARATE:-1} )) && proc_flags=("--xla_gpu_temp_buffer_use_separate_color=true")
 for m in $modes; do proc_flags+=("--xla_gpu_command_buffer_update_mode=$m"); done
+# Does every call re-record its CUDA graphs? XLA logs each re-recording at VLOG 3
+# (command_buffer_thunk.cc: "Update command buffer ... updated_allocs=N", then "Updated
+# command buffer in T μs; num_commands=C"): the first variant's `plan` alone, a few calls,
+# the log summed (updates and their host time, per graph size). VLOG=0 skips it.
+cmd_buffer_log() {  # cmd_buffer_log VARIANT
+  TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=command_buffer_thunk=3 python -m experiments.bench_infer \
+    --plan_only --calls ${VLOG_CALLS:-4} ${BENCH_ARGS:-} --variants "$1" 2>&1 | awk '
+    /Update command buffer/ { match($0, /updated_allocs=[0-9]+/)
+      allocs[substr($0, RSTART, RLENGTH)]++ }
+    /Updated command buffer in/ { n++; match($0, /in [0-9]+/); t = substr($0, RSTART + 3, RLENGTH - 3)
+      us += t; match($0, /num_commands=[0-9]+/); c = substr($0, RSTART + 13, RLENGTH - 13)
+      per[c] += t; cnt[c]++ }
+    /Execute command buffer/ { e++ }
+    /"plan_ms_p50"/ { match($0, /"plan_ms_p50.*"plan_obs_change_rel": [^,]*/)
+      print "plan: " substr($0, RSTART, RLENGTH) }
+    END { printf "command buffers: %d executions, %d updates, %.2f ms of host time in them\n", e, n, us / 1e3
+      for (c in cnt) printf "  %d commands: %d updates, %.1f us each\n", c, cnt[c], per[c] / cnt[c]
+      for (a in allocs) printf "  %s: %d\n", a, allocs[a] }'
+}
+export -f cmd_buffer_log
+(( ${VLOG:-1} )) && step 110 bash -c 'cmd_buffer_log "$1"' _ "$1"
 # Host cost per static thunk vs per executed kernel, with graphs (THUNKS>=1, the default) and
 # without (THUNKS=2; ~1 min each; THUNKS=0 skips): is the stall after each program's
 # first kernels a walk over its ~2,000 thunks? (experiments/bench_thunks.py)
