@@ -62,7 +62,8 @@ def pct(xs, q):
   return round(1e3 * float(np.percentile(xs, q)), 2)
 
 
-VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "loop_impl",
+VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
+                "loop_impl",
                 "impl", "kernel", "splits", "max_block", "merge", "own", "fused", "rsplits",
                 "xla_*")
 
@@ -70,7 +71,7 @@ VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instructio
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
   """"serve=1 unroll=30 xla_flag=v" -> (config overrides, layout options, compiler options)."""
   overrides, layout, options = {}, {"serve": False, "fuse": True, "unstack": True,
-                                    "instruction": False}, {}
+                                    "instruction": False, "stage": False}, {}
   for item in text.split():
     key, _, value = item.partition("=")
     if key.startswith("xla_"):
@@ -79,7 +80,7 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["inference_unroll"] = int(value)
     elif key == "flow_unroll":
       overrides["flow_unroll"] = bool(int(value))
-    elif key in ("serve", "fuse", "unstack", "instruction"):
+    elif key in ("serve", "fuse", "unstack", "instruction", "stage"):
       layout[key] = bool(int(value))
     elif key == "loop_impl":
       overrides["action_attention_impl"] = value
@@ -111,7 +112,8 @@ def build_variant(cfg, params, overrides: dict, layout: dict, steps: int, option
                     params)
   if layout["serve"]:
     model = serving.prepare(model, fuse=layout["fuse"], unstack=layout["unstack"])
-  make = lambda n: inference.Planner(model, n, prepare=False, compiler_options=options or None)
+  make = lambda n: inference.Planner(model, n, prepare=False, compiler_options=options or None,
+                                     stage_inputs=layout["stage"])
   return vcfg, make(steps), make(1)
 
 
@@ -139,24 +141,32 @@ def rel(x, y) -> float:
   return float(np.linalg.norm(x - y) / max(np.linalg.norm(y), 1e-12))
 
 
-def time_plan(plan_c, w, obs, ins, key) -> tuple[float, float]:
+def plan_runner(planner, plan_c, w, ins):
+  """`run(obs, key)` as a control loop calls `plan`: the compiled program, or with staged
+  inputs (`stage=1`) `Planner.plan`, which first copies them into the buffers it keeps."""
+  if planner.stage_inputs:
+    return lambda obs, key: planner.plan(obs, key, ins)
+  n0 = jnp.int32(0)
+  return lambda obs, key: plan_c(w, obs, ins, key, None, n0)
+
+
+def time_plan(run, obs, key) -> tuple[float, float]:
   """`plan` (prefill + loop as one program: one dispatch instead of two) on fresh observation
   buffers, then again on the same ones: only the output's (and maybe the temp's) address can
   differ from the previous execution, so graphs need few or no updates."""
-  n0 = jnp.int32(0)
-  t0 = time.perf_counter(); jax.block_until_ready(plan_c(w, obs, ins, key, None, n0))
-  t1 = time.perf_counter(); jax.block_until_ready(plan_c(w, obs, ins, key, None, n0))
+  t0 = time.perf_counter(); jax.block_until_ready(run(obs, key))
+  t1 = time.perf_counter(); jax.block_until_ready(run(obs, key))
   return t1 - t0, time.perf_counter() - t1
 
 
-def time_plan_only(a: Args, plan_c, w, ins, obs_pair, row: dict) -> dict:
+def time_plan_only(a: Args, run, plan_c, obs_pair, row: dict) -> dict:
   """`plan` alone: its p50/p99 on alternating observations, on the same ones, and its chunk
   on the full run's noise key (for `actions_rel_err_vs_first`: the first variant's chunk)."""
   obs, obs2 = obs_pair
-  key, n0 = jax.random.key, jnp.int32(0)
-  t_plan, t_replan = np.array([time_plan(plan_c, w, obs if i % 2 else obs2, ins, key(i))
+  key = jax.random.key
+  t_plan, t_replan = np.array([time_plan(run, obs if i % 2 else obs2, key(i))
                                for i in range(a.calls + 5)][5:]).T
-  got = [np.asarray(plan_c(w, o, ins, key(0), None, n0), np.float32) for o in obs_pair]
+  got = [np.asarray(run(o, key(0)), np.float32) for o in obs_pair]
   return {**row, "plan_only": True, "plan_ms_p50": pct(t_plan, 50),
           "plan_ms_p99": pct(t_plan, 99), "plan_same_obs_ms_p50": pct(t_replan, 50),
           "plan_obs_change_rel": rel(*got), "hlo_plan": trace_summary.hlo_stats(plan_c),
@@ -171,10 +181,11 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
   # The episode's instruction K/V, once, outside the timed calls.
   ins = planner.instruction(obs["t5_embedding"]) if layout["instruction"] else None
   plan_c, c_plan = aot(planner._plan, w, obs, ins, key(0), None, n0)
+  run = plan_runner(planner, plan_c, w, ins)
   row = {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps, "variant": variant,
          **floors(a, vcfg, layout), "compile_plan_s": round(c_plan, 1)}
   if a.plan_only:
-    return time_plan_only(a, plan_c, w, ins, obs_pair, row)
+    return time_plan_only(a, run, plan_c, obs_pair, row)
   pre_c, c_pre = aot(planner._prefill, w, obs, ins)
   cache = pre_c(w, obs, ins)
   samp_c, c_samp = aot(planner._sample, w, cache, key(0), None, n0)
@@ -189,7 +200,7 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
     # The same loop on the first call's cache (the call before used the fresh one, so its
     # buffer addresses still moved: this isolates the cache's memory state, not addresses).
     t3 = time.perf_counter(); jax.block_until_ready(samp_c(w, cache, key(i), None, n0))
-    t4 = time.perf_counter(); t_plan, t_replan = time_plan(plan_c, w, o, ins, key(i))
+    t4 = time.perf_counter(); t_plan, t_replan = time_plan(run, o, key(i))
     # Prefill and loop as two programs, dispatched back to back: does the host's start-up
     # work of the second overlap the first's kernels?
     t6 = time.perf_counter(); jax.block_until_ready(samp_c(w, pre_c(w, o, ins), key(i), None, n0))

@@ -26,16 +26,18 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # (session 8, H100: XLA loop plan 35.5 ms; Pallas with key splits 6,11 34.7, ~5 ms of each
 # not kernel time; a call fits about three): every untimed kernel change at once (the splits
 # merged by a Pallas kernel, the residual adds fused into the norms: 612 -> 494 kernels a
-# step, deviceless; self-attention's own keys in a program of their own); the Pallas loop
-# with splits alone (session 8's best; its rotation now pairs split and joined in
-# registers); the same traced with graphs on (what the host runs in the ~4 ms stall after
-# each program's first kernels); merge and fusion without the own split, then the merge
-# alone (552); without command buffers (what graphs save or cost); the XLA loop last (the
-# baseline on this card). Contexts are full length (the Pallas cross-attention's worst case).
+# step, deviceless; self-attention's own keys in a program of their own); the same with
+# staged inputs (kept buffers: no graph re-recorded for moved inputs); the Pallas loop with
+# splits alone (session 8's best; its rotation now pairs split and joined in registers); the
+# same traced with graphs on (what the host runs in the ~4 ms stall after each program's
+# first kernels); merge and fusion without the own split, then the merge alone (552);
+# without command buffers (what graphs save or cost); the XLA loop last (the baseline on
+# this card). Contexts are full length (the Pallas cross-attention's worst case).
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P merge=1 fused=1 own=1" "$P" "$P xla_enable_command_buffers_during_profiling=true" \
+  N="$P merge=1 fused=1 own=1"
+  set -- "$N" "$N stage=1" "$P" "$P xla_enable_command_buffers_during_profiling=true" \
     "$P merge=1 fused=1" "$P merge=1" "$P xla_gpu_enable_command_buffer=" "$B"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps

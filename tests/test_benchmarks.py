@@ -47,22 +47,29 @@ def test_bench_scripts_run_on_tiny(tmp_path):
   assert all(r["actions_rel_err_vs_first"] < 1e-5 for r in rows)
   # `plan` alone (a short device call): one compile a variant; the layouts still agree.
   plans = bench_infer.main(bench_infer.Args(preset="tiny", impl="xla", calls=3, steps=4,
-                                            variants=("serve=1 instruction=1", ""), plan_only=True))
+                                            variants=("serve=1 instruction=1", "",
+                                                      "serve=1 instruction=1 stage=1"),
+                                            plan_only=True))
   for p, full in zip(plans, (rows[2], rows[0])):
     assert p["plan_only"] and p["plan_ms_p50"] > 0 and "loop_ms_p50" not in p
     assert p["floor_total_ms"] == full["floor_total_ms"]
     assert p["plan_obs_change_rel"] > 1e-3  # the two observations give different chunks
   assert plans[1]["actions_rel_err_vs_first"] < 1e-5
+  # Staged inputs (`Planner.plan` copying them into kept buffers): the same chunks.
+  assert plans[2]["actions_rel_err_vs_first"] < 1e-6 and plans[2]["plan_obs_change_rel"] > 1e-3
 
 
 def test_variant_parsing():
   assert bench_infer.parse_variant("unroll=30 flow_unroll=1 xla_gpu_graph_min_graph_size=1") == (
       {"inference_unroll": 30, "flow_unroll": True},
-      {"serve": False, "fuse": True, "unstack": True, "instruction": False},
+      {"serve": False, "fuse": True, "unstack": True, "instruction": False, "stage": False},
       {"xla_gpu_graph_min_graph_size": "1"})
   assert bench_infer.parse_variant("serve=1 fuse=0 instruction=1 loop_impl=xla")[:2] == (
       {"action_attention_impl": "xla"},
-      {"serve": True, "fuse": False, "unstack": True, "instruction": True})
+      {"serve": True, "fuse": False, "unstack": True, "instruction": True, "stage": False})
+  assert bench_infer.parse_variant("serve=1 stage=1 own=1")[:2] == (
+      {"decode_own_split": True},
+      {"serve": True, "fuse": True, "unstack": True, "instruction": False, "stage": True})
   assert bench_infer.parse_variant("impl=xla kernel=dense")[0] == {
       "attention_impl": "xla", "attention_kernel": "dense"}
   assert bench_infer.parse_variant("loop_impl=pallas splits=6,11 max_block=128")[0] == {

@@ -179,6 +179,29 @@ def test_planner_plans_in_one_call_what_prefill_and_sample_give(tiny_model, tiny
   assert planner._plan._cache_size() == 1
 
 
+def test_staged_planner_keeps_its_input_buffers_and_plans_the_same(tiny_model, tiny_batch):
+  """`stage_inputs`: every call's observation, key and prefix land in the same device
+  buffers (what keeps XLA's CUDA graphs from re-recording), the chunks equal the unstaged
+  planner's call for call, and a new input shape gets new buffers instead of an error."""
+  obs = observation(tiny_batch)
+  prefix = jnp.where(tiny_batch["action_mask"], tiny_batch["actions"], 0.0)
+  staged, plain = (inference.Planner(tiny_model, num_steps=3, stage_inputs=s) for s in (1, 0))
+  addresses = lambda: jax.tree.map(lambda x: x.unsafe_buffer_pointer(), staged._staged)
+  first = None
+  for i, (o, n) in enumerate([(obs, 2), (dict(obs, state=obs["state"] + 1), 5), (obs, 0)]):
+    got = staged.plan(o, jax.random.key(i), None, prefix, n)
+    np.testing.assert_array_equal(got, plain.plan(o, jax.random.key(i), None, prefix, n))
+    np.testing.assert_array_equal(staged._staged["obs"]["state"], o["state"])
+    first = first or addresses()
+    assert addresses() == first
+  assert rel_err(got, staged.plan(obs, jax.random.key(9), None, prefix, 0)) > 1e-3  # the key
+  half = jax.tree.map(lambda x: x[:1], obs)
+  np.testing.assert_array_equal(staged.plan(half, jax.random.key(0)),
+                                plain.plan(half, jax.random.key(0)))
+  assert staged._staged["obs"]["state"].shape[0] == 1
+  assert staged._plan._cache_size() == 0  # the staged program alone
+
+
 def test_qk_norm_pair_is_one_reduction_with_the_same_values():
   norm_q, norm_k = (layers.RMSNorm(64, 1e-6, rngs=nnx.Rngs(i)) for i in (0, 1))
   norm_q.scale[...] = jax.random.normal(jax.random.key(2), (64,))

@@ -18,6 +18,7 @@ from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from wam_jax import serving
@@ -76,10 +77,16 @@ class Planner:
   keeps the layout given, e.g. the training layout to compare against). The weights are held
   as a flat list of arrays: an nnx.State would be flattened in Python on every call (1,357
   leaves at 30 layers: ~1.7 ms per call on a 2-core CPU, 0.3 ms as a list).
+
+  `stage_inputs`: `plan` first copies the call's inputs (observation, key, prefix) into
+  buffers it keeps and donates back each call, so every program input keeps its device
+  address from call to call. XLA re-records a CUDA graph whenever an allocation it reads
+  moved (`CommandBufferThunk`); fresh input buffers each call would re-record the graphs
+  that read them. One more small program per call (not yet timed on a GPU).
   """
 
   def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,
-               compiler_options: Mapping[str, object] | None = None):
+               compiler_options: Mapping[str, object] | None = None, stage_inputs: bool = False):
     if prepare and not serving.is_prepared(model):
       model = serving.prepare(model)
     graphdef, params = nnx.split(model)
@@ -92,6 +99,13 @@ class Planner:
                                                        num_steps=num_steps))
     self._plan = jit(lambda w, o, i, r, x, n: plan_fn(graphdef, merged(w), o, i, r, x, n,
                                                       num_steps=num_steps))
+    self.stage_inputs, self._staged = stage_inputs, None
+    self._stage = jax.jit(_copy_into, donate_argnums=0)
+    self._plan_staged = jit(
+        lambda w, s, i, impl: plan_fn(graphdef, merged(w), s["obs"], i,
+                                      jax.random.wrap_key_data(s["key"], impl=impl), s["prefix"],
+                                      s["prefix_len"], num_steps=num_steps),
+        static_argnums=3)
 
   def instruction(self, t5_BSD: jax.Array) -> dict[str, jax.Array]:
     return self._instruction(self.leaves, t5_BSD)
@@ -105,8 +119,29 @@ class Planner:
   def plan(self, observation, rng: jax.Array, instruction=None, prefix=None,
            prefix_len=0) -> jax.Array:
     """[B, H_a, 80] normalized canonical chunk for `observation`; `rng`: one key or [B]."""
+    if self.stage_inputs:
+      return self._plan_staged(self.leaves, self.stage(observation, rng, prefix, prefix_len),
+                               _maybe_dict(instruction), str(jax.random.key_impl(rng)))
     return self._plan(self.leaves, dict(observation), _maybe_dict(instruction), rng, prefix,
                       jnp.asarray(prefix_len, jnp.int32))
+
+  def stage(self, observation, rng: jax.Array, prefix=None, prefix_len=0) -> dict:
+    """The call's inputs copied into the kept buffers (new ones when a shape or dtype
+    changed): {"obs", "key" (its raw data), "prefix", "prefix_len"}."""
+    new = {"obs": dict(observation), "key": jax.random.key_data(rng), "prefix": prefix,
+           "prefix_len": jnp.asarray(prefix_len, jnp.int32)}
+    spec = lambda tree: jax.tree.map(lambda x: (np.shape(x), jnp.result_type(x)), tree)
+    if self._staged is None or spec(self._staged) != spec(new):
+      self._staged = jax.tree.map(jnp.array, new)  # copies: the caller's arrays stay theirs
+    else:
+      self._staged = self._stage(self._staged, new)
+    return self._staged
+
+
+def _copy_into(old, new):
+  """`new` written over `old` (donated): the result lives in old's buffers."""
+  return jax.tree.map(lambda o, n: jax.lax.dynamic_update_slice(o, jnp.asarray(n, o.dtype),
+                                                                 (0,) * o.ndim), old, new)
 
 
 def _maybe_dict(x):
