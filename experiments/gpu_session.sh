@@ -70,13 +70,14 @@ cmd_buffer_log() {  # cmd_buffer_log VARIANT
     --plan_only --calls ${VLOG_CALLS:-4} ${BENCH_ARGS:-} --variants "$1" 2>&1 | awk '
     /Update command buffer/ { match($0, /updated_allocs=[0-9]+/)
       allocs[substr($0, RSTART, RLENGTH)]++ }
-    /Updated command buffer in/ { n++; match($0, /in [0-9]+/); t = substr($0, RSTART + 3, RLENGTH - 3)
-      us += t; match($0, /num_commands=[0-9]+/); c = substr($0, RSTART + 13, RLENGTH - 13)
+    /Updated command buffer in/ { n++; match($0, /in [0-9]+/)
+      t = substr($0, RSTART + 3, RLENGTH - 3); us += t; match($0, /num_commands=[0-9]+/); c = substr($0, RSTART + 13, RLENGTH - 13)
       per[c] += t; cnt[c]++ }
     /Execute command buffer/ { e++ }
     /"plan_ms_p50"/ { match($0, /"plan_ms_p50.*"plan_obs_change_rel": [^,]*/)
       print "plan: " substr($0, RSTART, RLENGTH) }
-    END { printf "command buffers: %d executions, %d updates, %.2f ms of host time in them\n", e, n, us / 1e3
+    END { printf "command buffers: %d executions, %d updates, %.2f ms of host time in them\n",
+                 e, n, us / 1e3
       for (c in cnt) printf "  %d commands: %d updates, %.1f us each\n", c, cnt[c], per[c] / cnt[c]
       for (a in allocs) printf "  %s: %d\n", a, allocs[a] }'
 }
