@@ -43,7 +43,7 @@ fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations
 # to fixed addresses. A process-wide flag (it picks the allocator), so one process a mode.
-modes=$( (( ${MAX_MODES:-1} )) && python - <<'PY' 2>/dev/null
+modes=$( (( ${MAX_MODES:-0} )) && python - <<'PY' 2>/dev/null
 import jax, jax.numpy as jnp
 for m in ("SKIP_TEMP", "SKIP_PROFILED", "NEVER_UPDATE", "CAPTURE_CMD_NEVER_UPDATE"):
   try:
@@ -53,7 +53,9 @@ for m in ("SKIP_TEMP", "SKIP_PROFILED", "NEVER_UPDATE", "CAPTURE_CMD_NEVER_UPDAT
     pass
 PY
 )
-modes=$(echo $modes | tr ' ' '\n' | head -n ${MAX_MODES:-1})  # MAX_MODES=0 skips them
+# MAX_MODES=N runs the first N; none by default (the VLOG step shows first whether graphs
+# re-record at all).
+modes=$(echo $modes | tr ' ' '\n' | head -n ${MAX_MODES:-0})
 echo "update modes to run:" ${modes:-none}
 # Process-wide flags timed like the modes, first: the temp allocation from its own async
 # allocator at a fixed address every call (XLA's flag text: "improves cuda-graphs
@@ -71,7 +73,8 @@ cmd_buffer_log() {  # cmd_buffer_log VARIANT
     /Update command buffer/ { match($0, /updated_allocs=[0-9]+/)
       allocs[substr($0, RSTART, RLENGTH)]++ }
     /Updated command buffer in/ { n++; match($0, /in [0-9]+/)
-      t = substr($0, RSTART + 3, RLENGTH - 3); us += t; match($0, /num_commands=[0-9]+/); c = substr($0, RSTART + 13, RLENGTH - 13)
+      t = substr($0, RSTART + 3, RLENGTH - 3); us += t
+      match($0, /num_commands=[0-9]+/); c = substr($0, RSTART + 13, RLENGTH - 13)
       per[c] += t; cnt[c]++ }
     /Execute command buffer/ { e++ }
     /"plan_ms_p50"/ { match($0, /"plan_ms_p50.*"plan_obs_change_rel": [^,]*/)
@@ -97,14 +100,14 @@ export -f cmd_buffer_log
 trace=(); (( ${TRACE:-1} )) && trace=(--trace /tmp/trace --keep_traces "$OUT")
 nmodes=${#proc_flags[@]}
 # Each process-wide flag gets MODE_S seconds over the first MODE_N variants, after the main run.
-reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-120} + 5 ))
+reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-100} + 5 ))
 # BENCH_ARGS: more bench_infer arguments (a CPU smoke run of this script: "--preset tiny
 # --impl xla --steps 2"; a short call: "--plan_only", `plan` compiled and timed alone, about
 # half the time a variant, no trace).
 step $(( deadline - $(date +%s) - reserve )) python -m experiments.bench_infer \
   --calls ${CALLS:-40} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/results.jsonl" --variants "$@"
 for f in "${proc_flags[@]}"; do
-  XLA_FLAGS="$f" step ${MODE_S:-120} \
+  XLA_FLAGS="$f" step ${MODE_S:-100} \
     python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} \
     --out "$OUT/results.jsonl" --variants "${@:1:${MODE_N:-1}}"
 done
