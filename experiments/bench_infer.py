@@ -8,7 +8,8 @@ Parameters are built once and cast to bf16 (inference reads them once per call);
 variant is compiled and timed against the same weights. A variant is space-separated
 `key=value`: `unroll` (layer-scan unroll), `flow_unroll`, `serve` (the `serving.prepare`
 layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
-`instruction` (prefill with the episode's cached instruction K/V), `loop_impl` (the config's
+`instruction` (prefill with the episode's cached instruction K/V), `stage` (`plan` on
+inputs staged into kept buffers: `Planner(stage_inputs=True)`), `loop_impl` (the config's
 `action_attention_impl`: `xla`, `cudnn` or `pallas`), `impl` / `kernel` (`attention_impl` / `attention_kernel`, e.g.
 `impl=xla kernel=dense` for the prefill), or an `xla_*` compiler option for that compile. Reports
 p50/p99 over `--calls` timed calls after warm-up, each blocked on, next to its floors: weight
@@ -63,9 +64,8 @@ def pct(xs, q):
 
 
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
-                "loop_impl",
-                "impl", "kernel", "splits", "max_block", "merge", "own", "fused", "rsplits",
-                "xla_*")
+                "loop_impl", "impl", "kernel", "splits", "max_block", "merge", "own", "fused",
+                "rsplits", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
