@@ -139,9 +139,9 @@ class Planner:
 
 
 def _copy_into(old, new):
-  """`new` written over `old` (donated): the result lives in old's buffers."""
-  return jax.tree.map(lambda o, n: jax.lax.dynamic_update_slice(o, jnp.asarray(n, o.dtype),
-                                                                 (0,) * o.ndim), old, new)
+  """`new` (same shapes and dtypes, `Planner.stage` checked) written over `old` (donated):
+  the result lives in old's buffers."""
+  return jax.tree.map(lambda o, n: jax.lax.dynamic_update_slice(o, n, (0,) * o.ndim), old, new)
 
 
 def _maybe_dict(x):
