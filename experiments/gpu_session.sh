@@ -15,7 +15,7 @@ deadline=$(( $(date +%s) + ${BUDGET_S:-570} ))
 step() {  # step SECONDS command...
   local need=$1; shift
   local left=$(( deadline - $(date +%s) ))
-  if (( left < need )); then echo "SKIP (${left}s left < ${need}s): $*"; return; fi
+  if (( need <= 0 || left < need )); then echo "SKIP (${left}s left, ${need}s needed): $*"; return; fi
   echo "=== $*"; timeout "$need" "$@" 2>&1 | grep -v "^WARNING: All log messages" | tail -n 20
 }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
@@ -67,6 +67,10 @@ for m in $modes; do proc_flags+=("--xla_gpu_command_buffer_update_mode=$m"); don
 # (command_buffer_thunk.cc: "Update command buffer ... updated_allocs=N", then "Updated
 # command buffer in T μs; num_commands=C"): the first variant's `plan` alone, a few calls,
 # the log summed (updates and their host time, per graph size). VLOG=0 skips it.
+# An update re-records only the commands that touch a moved allocation (RecordUpdate skips
+# the rest): moved inputs cost the few kernels that read them, a moved temp nearly every
+# kernel of the program. So the probe runs twice, the second time with the temp at a fixed
+# address (SEPARATE), and the timed runs below then leave that flag out.
 cmd_buffer_log() {  # cmd_buffer_log VARIANT
   TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=command_buffer_thunk=3 python -m experiments.bench_infer \
     --plan_only --calls ${VLOG_CALLS:-4} ${BENCH_ARGS:-} --variants "$1" 2>&1 | awk '
@@ -85,7 +89,12 @@ cmd_buffer_log() {  # cmd_buffer_log VARIANT
       for (a in allocs) printf "  %s: %d\n", a, allocs[a] }'
 }
 export -f cmd_buffer_log
-(( ${VLOG:-1} )) && step 110 bash -c 'cmd_buffer_log "$1"' _ "$1"
+if (( ${VLOG:-1} )); then
+  for f in "" "${proc_flags[@]:0:${SEPARATE:-1}}"; do
+    echo "--- XLA_FLAGS=$f"; XLA_FLAGS="$f" step 110 bash -c 'cmd_buffer_log "$1"' _ "$1"
+  done
+  (( ${SEPARATE:-1} )) && proc_flags=("${proc_flags[@]:1}")
+fi
 # Host cost per static thunk vs per executed kernel, with graphs (THUNKS>=1, the default) and
 # without (THUNKS=2; ~1 min each; THUNKS=0 skips): is the stall after each program's
 # first kernels a walk over its ~2,000 thunks? (experiments/bench_thunks.py)
