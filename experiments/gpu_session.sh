@@ -66,7 +66,8 @@ for m in $modes; do proc_flags+=("--xla_gpu_command_buffer_update_mode=$m"); don
 # Does every call re-record its CUDA graphs? XLA logs each re-recording at VLOG 3
 # (command_buffer_thunk.cc: "Update command buffer ... updated_allocs=N", then "Updated
 # command buffer in T μs; num_commands=C"): the first variant's `plan` alone, a few calls,
-# the log summed (updates and their host time, per graph size). VLOG=0 skips it.
+# the log summed (updates and their host time, per graph size; PROBE_S seconds each, 110
+# by default). VLOG=0 skips it.
 # An update re-records only the commands that touch a moved allocation (RecordUpdate skips
 # the rest): moved inputs cost the few kernels that read them, a moved temp nearly every
 # kernel of the program. So the probe runs twice, the second time with the temp at a fixed
@@ -91,7 +92,7 @@ cmd_buffer_log() {  # cmd_buffer_log VARIANT
 export -f cmd_buffer_log
 if (( ${VLOG:-1} )); then
   for f in "" "${proc_flags[@]:0:${SEPARATE:-1}}"; do
-    echo "--- XLA_FLAGS=$f"; XLA_FLAGS="$f" step 110 bash -c 'cmd_buffer_log "$1"' _ "$1"
+    echo "--- XLA_FLAGS=$f"; XLA_FLAGS="$f" step ${PROBE_S:-110} bash -c 'cmd_buffer_log "$1"' _ "$1"
   done
   (( ${SEPARATE:-1} )) && proc_flags=("${proc_flags[@]:1}")
 fi
