@@ -69,11 +69,11 @@ for m in $modes; do proc_flags+=("--xla_gpu_command_buffer_update_mode=$m"); don
 # the log summed (updates and their host time, per graph size; PROBE_S seconds each, 110
 # by default). VLOG=0 skips it.
 # An update re-records only the commands that touch a moved allocation (RecordUpdate skips
-# the rest): moved inputs cost the few kernels that read them, a moved temp nearly every
-# kernel of the program. So the probe runs twice, the second time with the temp at a fixed
+# the rest; command_buffer_cmd.cc logs how many at VLOG 1): moved inputs cost the few
+# kernels that read them, a moved temp nearly every kernel of the program. So the probe runs twice, the second time with the temp at a fixed
 # address (SEPARATE), and the timed runs below then leave that flag out.
 cmd_buffer_log() {  # cmd_buffer_log VARIANT
-  TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=command_buffer_thunk=3 python -m experiments.bench_infer \
+  TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=command_buffer_thunk=3,command_buffer_cmd=1 python -m experiments.bench_infer \
     --plan_only --calls ${VLOG_CALLS:-4} ${BENCH_ARGS:-} --variants "$1" 2>&1 | awk '
     /Update command buffer/ { match($0, /updated_allocs=[0-9]+/)
       allocs[substr($0, RSTART, RLENGTH)]++ }
@@ -81,13 +81,17 @@ cmd_buffer_log() {  # cmd_buffer_log VARIANT
       t = substr($0, RSTART + 3, RLENGTH - 3); us += t
       match($0, /num_commands=[0-9]+/); c = substr($0, RSTART + 13, RLENGTH - 13)
       per[c] += t; cnt[c]++ }
+    /Updated [0-9]+ commands in/ { m++; match($0, /Updated [0-9]+/)
+      all += substr($0, RSTART + 8, RLENGTH - 8); match($0, /skipped [0-9]+/)
+      kept += substr($0, RSTART + 8, RLENGTH - 8) }
     /Execute command buffer/ { e++ }
     /"plan_ms_p50"/ { match($0, /"plan_ms_p50.*"plan_obs_change_rel": [^,]*/)
       print "plan: " substr($0, RSTART, RLENGTH) }
     END { printf "command buffers: %d executions, %d updates, %.2f ms of host time in them\n",
                  e, n, us / 1e3
       for (c in cnt) printf "  %d commands: %d updates, %.1f us each\n", c, cnt[c], per[c] / cnt[c]
-      for (a in allocs) printf "  %s: %d\n", a, allocs[a] }'
+      for (a in allocs) printf "  %s: %d\n", a, allocs[a]
+      if (m) printf "  commands re-recorded: %d of %d over %d updates\n", all - kept, all, m }'
 }
 export -f cmd_buffer_log
 if (( ${VLOG:-1} )); then
