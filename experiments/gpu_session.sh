@@ -70,10 +70,12 @@ for m in $modes; do proc_flags+=("--xla_gpu_command_buffer_update_mode=$m"); don
 # by default). VLOG=0 skips it.
 # An update re-records only the commands that touch a moved allocation (RecordUpdate skips
 # the rest; command_buffer_cmd.cc logs how many at VLOG 1): moved inputs cost the few
-# kernels that read them, a moved temp nearly every kernel of the program. So the probe runs twice, the second time with the temp at a fixed
-# address (SEPARATE), and the timed runs below then leave that flag out.
+# kernels that read them, a moved temp nearly every kernel of the program. So the probe runs
+# twice, the second time with the temp at a fixed address (SEPARATE), and the timed runs
+# below then leave that flag out.
 cmd_buffer_log() {  # cmd_buffer_log VARIANT
-  TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=command_buffer_thunk=3,command_buffer_cmd=1 python -m experiments.bench_infer \
+  TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=command_buffer_thunk=3,command_buffer_cmd=1 \
+    python -m experiments.bench_infer \
     --plan_only --calls ${VLOG_CALLS:-4} ${BENCH_ARGS:-} --variants "$1" 2>&1 | awk '
     /Update command buffer/ { match($0, /updated_allocs=[0-9]+/)
       allocs[substr($0, RSTART, RLENGTH)]++ }
