@@ -15,7 +15,9 @@ deadline=$(( $(date +%s) + ${BUDGET_S:-570} ))
 step() {  # step SECONDS command...
   local need=$1; shift
   local left=$(( deadline - $(date +%s) ))
-  if (( need <= 0 || left < need )); then echo "SKIP (${left}s left, ${need}s needed): $*"; return; fi
+  if (( need <= 0 || left < need )); then
+    echo "SKIP (${left}s left, ${need}s needed): $*"; return
+  fi
   echo "=== $*"; timeout "$need" "$@" 2>&1 | grep -v "^WARNING: All log messages" | tail -n 20
 }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
@@ -98,7 +100,8 @@ cmd_buffer_log() {  # cmd_buffer_log VARIANT
 export -f cmd_buffer_log
 if (( ${VLOG:-1} )); then
   for f in "" "${proc_flags[@]:0:${SEPARATE:-1}}"; do
-    echo "--- XLA_FLAGS=$f"; XLA_FLAGS="$f" step ${PROBE_S:-110} bash -c 'cmd_buffer_log "$1"' _ "$1"
+    echo "--- XLA_FLAGS=$f"
+    XLA_FLAGS="$f" step ${PROBE_S:-110} bash -c 'cmd_buffer_log "$1"' _ "$1"
   done
   (( ${SEPARATE:-1} )) && proc_flags=("${proc_flags[@]:1}")
 fi
