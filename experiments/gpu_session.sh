@@ -62,7 +62,7 @@ echo "update modes to run:" ${modes:-none}
 # Process-wide flags timed like the modes, first: the temp allocation from its own async
 # allocator at a fixed address every call (XLA's flag text: "improves cuda-graphs
 # performance"); if the temp moves between calls, every graph touching it is re-recorded.
-# SEPARATE=0 skips it.
+# With VLOG=1 the probe below runs it instead of a timed run. SEPARATE=0 skips it.
 proc_flags=(); (( ${SEPARATE:-1} )) && proc_flags=("--xla_gpu_temp_buffer_use_separate_color=true")
 for m in $modes; do proc_flags+=("--xla_gpu_command_buffer_update_mode=$m"); done
 # Does every call re-record its CUDA graphs? XLA logs each re-recording at VLOG 3
