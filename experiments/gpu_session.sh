@@ -101,7 +101,7 @@ export -f cmd_buffer_log
 if (( ${VLOG:-1} )); then
   for f in "" "${proc_flags[@]:0:${SEPARATE:-1}}"; do
     echo "--- XLA_FLAGS=$f"
-    XLA_FLAGS="$f" step ${PROBE_S:-110} bash -c 'cmd_buffer_log "$1"' _ "$1"
+    XLA_FLAGS="${XLA_FLAGS:-} $f" step ${PROBE_S:-110} bash -c 'cmd_buffer_log "$1"' _ "$1"
   done
   (( ${SEPARATE:-1} )) && proc_flags=("${proc_flags[@]:1}")
 fi
