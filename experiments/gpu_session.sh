@@ -126,7 +126,7 @@ reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-100} + 5 ))
 step $(( deadline - $(date +%s) - reserve )) python -m experiments.bench_infer \
   --calls ${CALLS:-40} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/results.jsonl" --variants "$@"
 for f in "${proc_flags[@]}"; do
-  XLA_FLAGS="$f" step ${MODE_S:-100} \
+  XLA_FLAGS="${XLA_FLAGS:-} $f" step ${MODE_S:-100} \
     python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} \
     --out "$OUT/results.jsonl" --variants "${@:1:${MODE_N:-1}}"
 done
