@@ -98,10 +98,12 @@ cmd_buffer_log() {  # cmd_buffer_log VARIANT
       if (m) printf "  commands re-recorded: %d of %d over %d updates\n", all - kept, all, m }'
 }
 export -f cmd_buffer_log
+# Flags are joined to the caller's XLA_FLAGS by `echo` (no stray blank: XLA takes an
+# XLA_FLAGS that does not start with "--" for a file name and aborts).
 if (( ${VLOG:-1} )); then
   for f in "" "${proc_flags[@]:0:${SEPARATE:-1}}"; do
     echo "--- XLA_FLAGS=$f"
-    XLA_FLAGS="${XLA_FLAGS:-} $f" step ${PROBE_S:-110} bash -c 'cmd_buffer_log "$1"' _ "$1"
+    XLA_FLAGS="$(echo ${XLA_FLAGS:-} $f)" step ${PROBE_S:-110} bash -c 'cmd_buffer_log "$1"' _ "$1"
   done
   (( ${SEPARATE:-1} )) && proc_flags=("${proc_flags[@]:1}")
 fi
@@ -126,7 +128,7 @@ reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-100} + 5 ))
 step $(( deadline - $(date +%s) - reserve )) python -m experiments.bench_infer \
   --calls ${CALLS:-40} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/results.jsonl" --variants "$@"
 for f in "${proc_flags[@]}"; do
-  XLA_FLAGS="${XLA_FLAGS:-} $f" step ${MODE_S:-100} \
+  XLA_FLAGS="$(echo ${XLA_FLAGS:-} $f)" step ${MODE_S:-100} \
     python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} \
     --out "$OUT/results.jsonl" --variants "${@:1:${MODE_N:-1}}"
 done
