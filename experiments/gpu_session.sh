@@ -59,12 +59,19 @@ PY
 # re-record at all).
 modes=$(echo $modes | tr ' ' '\n' | head -n ${MAX_MODES:-0})
 echo "update modes to run:" ${modes:-none}
-# Process-wide flags timed like the modes, first: the temp allocation from its own async
-# allocator at a fixed address every call (XLA's flag text: "improves cuda-graphs
-# performance"); if the temp moves between calls, every graph touching it is re-recorded.
-# With VLOG=1 the probe below runs it instead of a timed run. SEPARATE=0 skips it.
-proc_flags=(); (( ${SEPARATE:-1} )) && proc_flags=("--xla_gpu_temp_buffer_use_separate_color=true")
+# The temp allocation from its own async allocator at a fixed address every call (XLA's
+# flag text: "improves cuda-graphs performance"); if the temp moves between calls, every
+# graph touching it is re-recorded. The probe below runs it (VLOG=1), else it is timed
+# like the modes, first. SEPARATE=0 skips it.
+separate=(); (( ${SEPARATE:-1} )) && separate=("--xla_gpu_temp_buffer_use_separate_color=true")
+proc_flags=(); (( ${VLOG:-1} )) || proc_flags=("${separate[@]}")
 for m in $modes; do proc_flags+=("--xla_gpu_command_buffer_update_mode=$m"); done
+# with_flags FLAG... -- COMMAND...: COMMAND with FLAGs added to the caller's XLA_FLAGS, joined
+# without a stray blank (XLA takes an XLA_FLAGS not starting with "--" for a file name).
+with_flags() {
+  local add=(); while [[ $1 != -- ]]; do add+=("$1"); shift; done; shift
+  XLA_FLAGS="$(echo ${XLA_FLAGS:-} "${add[@]}")" "$@"
+}
 # Does every call re-record its CUDA graphs? XLA logs each re-recording at VLOG 3
 # (command_buffer_thunk.cc: "Update command buffer ... updated_allocs=N", then "Updated
 # command buffer in T μs; num_commands=C"): the first variant's `plan` alone, a few calls,
@@ -98,20 +105,17 @@ cmd_buffer_log() {  # cmd_buffer_log VARIANT
       if (m) printf "  commands re-recorded: %d of %d over %d updates\n", all - kept, all, m }'
 }
 export -f cmd_buffer_log
-# Flags are joined to the caller's XLA_FLAGS by `echo` (no stray blank: XLA takes an
-# XLA_FLAGS that does not start with "--" for a file name and aborts).
 if (( ${VLOG:-1} )); then
-  for f in "" "${proc_flags[@]:0:${SEPARATE:-1}}"; do
-    echo "--- XLA_FLAGS=$f"
-    XLA_FLAGS="$(echo ${XLA_FLAGS:-} $f)" step ${PROBE_S:-110} bash -c 'cmd_buffer_log "$1"' _ "$1"
+  for f in "" "${separate[@]}"; do
+    echo "--- XLA_FLAGS +$f"
+    with_flags $f -- step ${PROBE_S:-110} bash -c 'cmd_buffer_log "$1"' _ "$1"
   done
-  (( ${SEPARATE:-1} )) && proc_flags=("${proc_flags[@]:1}")
 fi
 # Host cost per static thunk vs per executed kernel, with graphs (THUNKS>=1, the default) and
 # without (THUNKS=2; ~1 min each; THUNKS=0 skips): is the stall after each program's
 # first kernels a walk over its ~2,000 thunks? (experiments/bench_thunks.py)
 (( ${THUNKS:-1} >= 1 )) && step 90 python -m experiments.bench_thunks --out "$OUT/results.jsonl"
-(( ${THUNKS:-1} >= 2 )) && XLA_FLAGS="--xla_gpu_enable_command_buffer=" step 90 \
+(( ${THUNKS:-1} >= 2 )) && with_flags --xla_gpu_enable_command_buffer= -- step 90 \
   python -m experiments.bench_thunks --out "$OUT/results.jsonl"
 # The loop's two attention shapes alone, kernel settings vs XLA (~1.5 min; DECODE=0 skips).
 (( ${DECODE:-1} )) && step 100 python -m experiments.bench_decode_attention --calls 10 \
@@ -128,7 +132,7 @@ reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-100} + 5 ))
 step $(( deadline - $(date +%s) - reserve )) python -m experiments.bench_infer \
   --calls ${CALLS:-40} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/results.jsonl" --variants "$@"
 for f in "${proc_flags[@]}"; do
-  XLA_FLAGS="$(echo ${XLA_FLAGS:-} $f)" step ${MODE_S:-100} \
+  with_flags "$f" -- step ${MODE_S:-100} \
     python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} \
     --out "$OUT/results.jsonl" --variants "${@:1:${MODE_N:-1}}"
 done
