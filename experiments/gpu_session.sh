@@ -11,6 +11,7 @@
 set -u
 export PYTHONPATH=.:$(ls wheels/*.whl | tr '\n' ':') PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+exec > >(tee -a "$OUT/session.log") 2>&1
 deadline=$(( $(date +%s) + ${BUDGET_S:-570} ))
 step() {  # step SECONDS command...
   local need=$1; shift
