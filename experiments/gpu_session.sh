@@ -9,7 +9,12 @@
 #     --platform manylinux2014_x86_64 -d wheels tyro docstring-parser typeguard shtab \
 #     typing-inspection
 set -u
-export PYTHONPATH=.:$(ls wheels/*.whl | tr '\n' ':') PYTHONUNBUFFERED=1
+export PYTHONPATH=.:$(ls wheels/*.whl 2>/dev/null | tr '\n' ':') PYTHONUNBUFFERED=1
+# A fresh checkout has no wheels/: say so before the device time goes on a failed import.
+if ! python -c "import tyro" 2>/dev/null; then
+  echo "tyro is not importable: fetch wheels/ with the command in this script's header" >&2
+  exit 2
+fi
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 exec > >(tee -a "$OUT/session.log") 2>&1
 deadline=$(( $(date +%s) + ${BUDGET_S:-570} ))
@@ -140,4 +145,6 @@ done
 # Host cost per call with the serving layout's 1,357 weight buffers (tiny widths): a no-op
 # over them costs 0.91 ms as a list on the H100 (session 8; 3.6 ms as an nnx.State).
 # DISPATCH=0 skips it (a short call).
-(( ${DISPATCH:-1} )) && step 85 python -m experiments.bench_dispatch --out "$OUT/results.jsonl"
+if (( ${DISPATCH:-1} )); then
+  step 85 python -m experiments.bench_dispatch --out "$OUT/results.jsonl"
+fi
