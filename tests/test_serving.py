@@ -35,7 +35,15 @@ def test_prepared_layout_is_per_layer_fused_and_leaves_the_original(tiny_cfg, ti
   np.testing.assert_array_equal(attn.qkv.kernel[...][:, tiny_cfg.attn_dim:2 * tiny_cfg.attn_dim],
                                 tiny_model.blocks.video.self_attn.k.kernel[...][2])
   cross = served.blocks[0].action.cross_attn
-  assert cross.q is not None and cross.kv.kernel.shape == (tiny_cfg.action_dim, 2 * tiny_cfg.action_dim)
+  assert cross.q is not None and cross.kv is None and served.blocks[0].video.cross_attn.kv is not None
+  # The action context's k|v of every layer: one weight, layer-major, k then v.
+  d, n = tiny_cfg.action_dim, tiny_cfg.num_layers
+  ctx_kv = served.action_context_kv.kernel[...]
+  assert ctx_kv.shape == (d, n * 2 * d)
+  np.testing.assert_array_equal(ctx_kv[:, (2 * 2 + 1) * d:(2 * 2 + 2) * d],
+                                tiny_model.blocks.action.cross_attn.v.kernel[...][2])
+  with pytest.raises(ValueError, match="action_context_kv"):
+    cross.key_value(jnp.zeros((1, 4, d)))
   with pytest.raises(ValueError, match="already in the serving layout"):
     serving.prepare(served)
   # The original keeps the stacked, unfused training layout.

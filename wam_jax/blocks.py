@@ -64,7 +64,7 @@ class Attention(nnx.Module):
     """`key_value(embed(x))` through the folded projection (`fold_input`)."""
     y = self.kv_of_input(x_BLE)
     inner = self.kv.sizes[0]
-    return self._key_value_heads(y[..., :inner], y[..., inner:])
+    return self.key_value_heads(y[..., :inner], y[..., inner:])
 
   def _heads(self, x_BLI: jax.Array) -> jax.Array:
     b, l, _ = x_BLI.shape
@@ -74,10 +74,14 @@ class Attention(nnx.Module):
     return self._heads(self.norm_q(self.q(x_BLD)))
 
   def key_value(self, x_BLD: jax.Array) -> tuple[jax.Array, jax.Array]:
+    if self.kv is None and self.k is None:
+      raise ValueError("this cross-attention's k|v projection was moved into the model's "
+                       "`action_context_kv` (serving layout): pass its output to key_value_heads")
     k, v = self.kv(x_BLD) if self.kv is not None else (self.k(x_BLD), self.v(x_BLD))
-    return self._key_value_heads(k, v)
+    return self.key_value_heads(k, v)
 
-  def _key_value_heads(self, k_BLI: jax.Array, v_BLI: jax.Array):
+  def key_value_heads(self, k_BLI: jax.Array, v_BLI: jax.Array):
+    """Projected k and v [B, L, I] -> [B, L, H, K] each, k normed."""
     return self._heads(self.norm_k(k_BLI)), self._heads(v_BLI)
 
   def query_key_value(self, x_BLD: jax.Array, joint: bool = False):

@@ -98,6 +98,8 @@ class WorldActionModel(nnx.Module):
                                     rngs=rngs, dtype=dt, kernel_init=normal)
     self.action_head = ModulatedHead(da, cfg.canonical_dim, cfg.eps, rngs=rngs)
     self.student = FourDStudent(cfg, rngs=rngs)
+    # Serving layout only (`serving.prepare`): every layer's action cross-attention k|v.
+    self.action_context_kv: layers.FusedLinear | None = nnx.data(None)
 
   # ---- inputs --------------------------------------------------------------------------
   def embed_frames(self, z_BThwC: jax.Array) -> jax.Array:
@@ -283,9 +285,12 @@ class WorldActionModel(nnx.Module):
       proprio = self.video_proprio(obs)
       text = (instruction["text_k"], instruction["text_v"])
     ctx_a, ctx_len_a = self.action_context(obs)
+    # Serving layout: the action context's k|v of all layers as one GEMM over one weight.
+    ctx_kv_a = None if self.action_context_kv is None else list(self.action_context_kv(ctx_a))
     layout = attention.prefill_layout(p)
 
-    def layer(blk, xv, text_kv):
+    def layer(blk, xv, xs):
+      text_kv, kv_a = xs
       if text_kv is None:
         ctx_kv = blk.video.context_kv(video.ctx)
       else:
@@ -295,9 +300,11 @@ class WorldActionModel(nnx.Module):
         pad = lambda t5, x: _pad_context(jnp.concatenate([t5, x.astype(t5.dtype)], 1), cfg.video_ctx_len)
         ctx_kv = (pad(text_kv[0], pk), pad(text_kv[1], pv))
       xv, kv = blocks.video_block(blk.video, xv, video, ctx_kv, layout, cfg)
-      return xv, (kv, blk.action.context_kv(ctx_a))
+      cross = blk.action.cross_attn
+      return xv, (kv, cross.key_value(ctx_a) if kv_a is None else
+                  cross.key_value_heads(*jnp.split(kv_a, 2, axis=-1)))
 
-    _, (kv, ctx_kv) = self._layer_loop(layer, x_v, text)
+    _, (kv, ctx_kv) = self._layer_loop(layer, x_v, (text, ctx_kv_a))
     return {"k": kv[0], "v": kv[1], "ctx_k": ctx_kv[0], "ctx_v": ctx_kv[1],
             "ctx_len": ctx_len_a, "action_mask": obs["action_mask"].astype(bool),
             "state": obs["state"]}

@@ -13,11 +13,14 @@ call reads every weight once, and on a GPU both choices cost it time (H100, wam-
 `prepare` returns a new model whose `blocks` is an `nnx.List` of per-layer blocks (every
 weight and every cache entry its own buffer, read in place even inside a rolled loop), with
 self-attention q|k|v and cross-attention k|v fused, and matmul weights cast to the compute
-dtype (norms and modulation tables stay fp32). The proprio token's video cross-attention
-K/V come straight from the 80-dim state (`layers.compose` of its embedding and the k|v
-projection): 30 x 1 MB of weights read per prefill instead of 30 x 37.7 MB. Outputs equal
-the training layout's up to float rounding. It is for `inference.prefill` / `sample_actions`
-only: train, checkpoint and export the original.
+dtype (norms and modulation tables stay fp32). With both, the 30 layers' action
+cross-attention k|v of the (per-call) action context become one weight,
+`action_context_kv`: XLA merged those GEMMs anyway, over a concatenation of the 30 weights
+that it copied on every prefill (126 MB; deviceless H100 compile). The proprio token's video
+cross-attention K/V come straight from the 80-dim state (`layers.compose` of its embedding
+and the k|v projection): 30 x 1 MB of weights read per prefill instead of 30 x 37.7 MB.
+Outputs equal the training layout's up to float rounding. It is for `inference.prefill` /
+`sample_actions` only: train, checkpoint and export the original.
 """
 
 from __future__ import annotations
@@ -53,6 +56,11 @@ def prepare(model: WorldActionModel, *, fuse: bool = True, unstack: bool = True,
     block_def, block_state = nnx.split(served.blocks)
     served.blocks = nnx.List([nnx.merge(block_def, jax.tree.map(lambda a, i=i: a[i], block_state))
                               for i in range(served.config.num_layers)])
+    if fuse:
+      crosses = [blk.action.cross_attn for blk in served.blocks]
+      served.action_context_kv = layers.FusedLinear([c.kv for c in crosses])
+      for c in crosses:
+        c.kv = None
   return served
 
 
