@@ -39,14 +39,17 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # splits alone (session 8's best; its rotation now pairs split and joined in registers); the
 # same traced with graphs on (what the host runs in the ~4 ms stall after each program's
 # first kernels); merge and fusion without the own split, then the merge alone (552);
-# without command buffers (what graphs save or cost); the XLA loop last (the baseline on
-# this card). Contexts are full length (the Pallas cross-attention's worst case).
+# without command buffers (what graphs save or cost); with cuBLASLt (its epilogue can take
+# the GELU after the prefill's cuBLAS FFN GEMM: 29 kernels, 0.26 ms in session 8); the XLA
+# loop last (the baseline on this card). Contexts are full length (the Pallas
+# cross-attention's worst case).
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
   N="$P merge=1 fused=1 own=1"
   set -- "$N" "$N stage=1" "$P" "$P xla_enable_command_buffers_during_profiling=true" \
-    "$P merge=1 fused=1" "$P merge=1" "$P xla_gpu_enable_command_buffer=" "$B"
+    "$P merge=1 fused=1" "$P merge=1" "$P xla_gpu_enable_command_buffer=" \
+    "$N xla_gpu_enable_cublaslt=true" "$B"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations
