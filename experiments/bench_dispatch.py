@@ -1,6 +1,7 @@
 """Host cost of one inference call, apart from the device work: what a control loop pays per
 chunk in Python and dispatch. Runs the `tiny` widths at the full model's 30 layers (the same
-1,357 weight buffers as `wam-5b` in the serving layout), where device work is small.
+weight buffers as `wam-5b` in the serving layout: 1,299, each row records the count), where
+device work is small.
 
     python -m experiments.bench_dispatch            # CPU is enough
 

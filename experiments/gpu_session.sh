@@ -145,8 +145,9 @@ for f in "${proc_flags[@]}"; do
     python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} \
     --out "$OUT/results.jsonl" --variants "${@:1:${MODE_N:-1}}"
 done
-# Host cost per call with the serving layout's 1,357 weight buffers (tiny widths): a no-op
-# over them costs 0.91 ms as a list on the H100 (session 8; 3.6 ms as an nnx.State).
+# Host cost per call with the serving layout's 1,299 weight buffers (tiny widths): a no-op
+# over them cost 0.91 ms as a list on the H100 (session 8, then 1,357 buffers; 3.6 ms as an
+# nnx.State).
 # DISPATCH=0 skips it (a short call).
 if (( ${DISPATCH:-1} )); then
   step 85 python -m experiments.bench_dispatch --out "$OUT/results.jsonl"

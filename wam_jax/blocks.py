@@ -62,9 +62,7 @@ class Attention(nnx.Module):
 
   def key_value_of_input(self, x_BLE: jax.Array) -> tuple[jax.Array, jax.Array]:
     """`key_value(embed(x))` through the folded projection (`fold_input`)."""
-    y = self.kv_of_input(x_BLE)
-    inner = self.kv.sizes[0]
-    return self.key_value_heads(y[..., :inner], y[..., inner:])
+    return self.joint_key_value_heads(self.kv_of_input(x_BLE))
 
   def _heads(self, x_BLI: jax.Array) -> jax.Array:
     b, l, _ = x_BLI.shape
@@ -76,13 +74,18 @@ class Attention(nnx.Module):
   def key_value(self, x_BLD: jax.Array) -> tuple[jax.Array, jax.Array]:
     if self.kv is None and self.k is None:
       raise ValueError("this cross-attention's k|v projection was moved into the model's "
-                       "`action_context_kv` (serving layout): pass its output to key_value_heads")
+                       "`action_context_kv` (serving layout): pass its output to "
+                       "joint_key_value_heads")
     k, v = self.kv(x_BLD) if self.kv is not None else (self.k(x_BLD), self.v(x_BLD))
     return self.key_value_heads(k, v)
 
   def key_value_heads(self, k_BLI: jax.Array, v_BLI: jax.Array):
     """Projected k and v [B, L, I] -> [B, L, H, K] each, k normed."""
     return self._heads(self.norm_k(k_BLI)), self._heads(v_BLI)
+
+  def joint_key_value_heads(self, kv_BLJ: jax.Array):
+    """`key_value_heads` of one k|v projection's output [B, L, 2I] (k first)."""
+    return self.key_value_heads(*jnp.split(kv_BLJ, 2, axis=-1))
 
   def query_key_value(self, x_BLD: jax.Array, joint: bool = False):
     """Self-attention q, k, v [B, L, H, K], q and k normed.

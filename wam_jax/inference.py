@@ -76,7 +76,8 @@ class Planner:
   cache. The model is put in the serving layout unless it already is (`prepare=False`
   keeps the layout given, e.g. the training layout to compare against). The weights are held
   as a flat list of arrays: an nnx.State would be flattened in Python on every call (1,357
-  leaves at 30 layers: ~1.7 ms per call on a 2-core CPU, 0.3 ms as a list).
+  leaves at 30 layers when measured, 1,299 now: ~1.7 ms per call on a 2-core CPU, 0.3 ms as
+  a list).
 
   `stage_inputs`: `plan` first copies the call's inputs (observation, key, prefix) into
   buffers it keeps and donates back each call, so every program input keeps its device

@@ -301,8 +301,7 @@ class WorldActionModel(nnx.Module):
         ctx_kv = (pad(text_kv[0], pk), pad(text_kv[1], pv))
       xv, kv = blocks.video_block(blk.video, xv, video, ctx_kv, layout, cfg)
       cross = blk.action.cross_attn
-      return xv, (kv, cross.key_value(ctx_a) if kv_a is None else
-                  cross.key_value_heads(*jnp.split(kv_a, 2, axis=-1)))
+      return xv, (kv, cross.key_value(ctx_a) if kv_a is None else cross.joint_key_value_heads(kv_a))
 
     _, (kv, ctx_kv) = self._layer_loop(layer, x_v, (text, ctx_kv_a))
     return {"k": kv[0], "v": kv[1], "ctx_k": ctx_kv[0], "ctx_v": ctx_kv[1],
