@@ -30,24 +30,24 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
 # The card's XLA target description, for deviceless kernel counts (experiments/targets/).
 python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
-# Variants are the script's arguments. By default, in order of what they can decide
-# (session 8, H100: XLA loop plan 35.5 ms; Pallas with key splits 6,11 34.7, ~5 ms of each
-# not kernel time; a call fits about three): every untimed kernel change at once (the splits
-# merged by a Pallas kernel, the residual adds fused into the norms: 612 -> 494 kernels a
-# step, deviceless; self-attention's own keys in a program of their own); the same with
-# staged inputs (kept buffers: no graph re-recorded for moved inputs); the Pallas loop with
-# splits alone (session 8's best; its rotation now pairs split and joined in registers); the
-# same traced with graphs on (what the host runs in the ~4 ms stall after each program's
-# first kernels); merge and fusion without the own split, then the merge alone (552);
-# without command buffers (what graphs save or cost); with cuBLASLt (its epilogue can take
-# the GELU after the prefill's cuBLAS FFN GEMM: 29 kernels, 0.26 ms in session 8); the XLA
-# loop last (the baseline on this card). Contexts are full length (the Pallas
-# cross-attention's worst case).
+# Variants are the script's arguments. By default, in order of what they can decide (session
+# 8, H100: XLA loop plan 35.5 ms; Pallas with key splits 6,11 34.7, ~5 ms of each not kernel
+# time; a call fits about three): every untimed kernel change at once (the splits merged by
+# a Pallas kernel, the residual adds fused into the norms: 612 -> 494 kernels a step,
+# deviceless; self-attention's own keys in a program of their own); the same with the FFN's
+# GELU inside its GEMM (464 a step, deviceless); the same with staged inputs (kept buffers:
+# no graph re-recorded for moved inputs); the Pallas loop with splits alone (session 8's
+# best; its rotation now pairs split and joined in registers); the same traced with graphs
+# on (what the host runs in the ~4 ms stall after each program's first kernels); merge and
+# fusion without the own split, then the merge alone (552); without command buffers (what
+# graphs save or cost); with cuBLASLt (its epilogue can take the GELU after the prefill's
+# cuBLAS FFN GEMM: 29 kernels, 0.26 ms in session 8); the XLA loop last (the baseline on
+# this card). Contexts are full length (the Pallas cross-attention's worst case).
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
   N="$P merge=1 fused=1 own=1"
-  set -- "$N" "$N stage=1" "$P" "$P xla_enable_command_buffers_during_profiling=true" \
+  set -- "$N" "$N gelu=1" "$N stage=1" "$P" "$P xla_enable_command_buffers_during_profiling=true" \
     "$P merge=1 fused=1" "$P merge=1" "$P xla_gpu_enable_command_buffer=" \
     "$N xla_gpu_enable_cublaslt=true" "$B"
 fi
@@ -128,6 +128,9 @@ fi
   python -m experiments.bench_thunks --out "$OUT/results.jsonl"
 # The loop's two attention shapes alone, kernel settings vs XLA (~1.5 min; DECODE=0 skips).
 (( ${DECODE:-1} )) && step 100 python -m experiments.bench_decode_attention --calls 10 \
+  --warps 4 --out "$OUT/results.jsonl"
+# The FFN up-projection + GELU alone, the Pallas kernel's tilings vs XLA (~40 s; GELU=0 skips).
+(( ${GELU:-1} )) && step 45 python -m experiments.bench_gelu_gemm --calls 10 --block_k 128 256 \
   --warps 4 --out "$OUT/results.jsonl"
 # TRACE=1 (default) profiles every variant and keeps each raw `plan` trace in $OUT (at most
 # 8 files come back, 3 of them the log, the target and the results: trace 5 variants or fewer).

@@ -46,6 +46,7 @@ class Args:
   steps: int = 10
   target: str = "h100"  # a file in experiments/targets
   variants: tuple[str, ...] = ("",)  # `bench_infer` variants (the serving layout always)
+  programs: tuple[str, ...] = ("prefill", "loop", "plan")  # `loop` alone: ~1/4 of the time
   out: str | None = None
 
 
@@ -143,6 +144,8 @@ def main(a: Args) -> list[dict]:
     for name, fn, args in (("prefill", planner._prefill, (w, obs, ins)),
                            ("loop", planner._sample, (w, cache, key, None, n0)),
                            ("plan", planner._plan, (w, obs, ins, key, None, n0))):
+      if name not in a.programs:
+        continue
       t0 = time.perf_counter()
       compiled = fn.lower(*args).compile()
       row[f"compile_{name}_s"] = round(time.perf_counter() - t0, 1)

@@ -170,9 +170,10 @@ def test_deviceless_gpu_kernel_count_of_the_action_loop(tmp_path):
   out = tmp_path / "kc.jsonl"
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   subprocess.run([sys.executable, "-m", "experiments.kernel_count", "--preset", "tiny",
-                  "--variants", "", "fused=1", "--out", str(out)], check=True, env=env,
+                  "--variants", "", "fused=1", "fused=1 gelu=1", "--out", str(out)],
+                 check=True, env=env,
                  timeout=900, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-  row, fused = (json.loads(l) for l in out.read_text().splitlines()[-2:])
+  row, fused, gelu = (json.loads(l) for l in out.read_text().splitlines()[-3:])
   layers = configs.get("tiny").num_layers
   loop = row["loop"]
   assert loop["loop0_kernels"] <= 25 * layers
@@ -185,6 +186,11 @@ def test_deviceless_gpu_kernel_count_of_the_action_loop(tmp_path):
   kernels = fused["loop"]["loop0_families"]
   assert sum(n for k, n in kernels.items() if k.startswith("custom-call")) == 3 * layers - 1
   assert fused["loop"]["loop0_kernels"] <= loop["loop0_kernels"]
+  # The FFN's GELU in its GEMM: one more custom call a layer, no more kernels (464 a step at
+  # full width, bf16).
+  kernels = gelu["loop"]["loop0_families"]
+  assert sum(n for k, n in kernels.items() if k.startswith("custom-call")) == 4 * layers - 1
+  assert gelu["loop"]["loop0_kernels"] <= fused["loop"]["loop0_kernels"]
 
 
 def test_thunk_bench_separates_static_thunks_from_executed_kernels():

@@ -85,7 +85,7 @@ def _model(dtype: str, impl: str) -> WorldActionModel:
   model = randomize_heads(WorldActionModel(cfg, rngs=nnx.Rngs(0)))
   a = model.blocks.action
   for i, v in enumerate((a.self_attn.o.bias, a.cross_attn.o.bias, a.ffn.fc2.bias, a.norm3.scale,
-                         a.norm3.bias)):
+                         a.norm3.bias, a.ffn.fc1.bias)):
     v[...] = v[...] + 0.2 * jax.random.normal(jax.random.key(10 + i), v[...].shape)
   return model
 

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from wam_jax import attention, axes, layers, residual_norm, rope
+from wam_jax import attention, axes, gelu_gemm, layers, residual_norm, rope
 from wam_jax.configs import ModelConfig
 
 ACT = (axes.BATCH, axes.SEQ, axes.EMBED)
@@ -308,7 +308,12 @@ def fused_action_block(block: DiTBlock, carry, action: Stream, slots_kv, ctx_kv,
   c = attention.cross_attention(q, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
                                 cfg.decode_kernel(1))
   x, h = norm(split(c, block.cross_attn.o, j_c), block.cross_attn.o, x, None, row(4, True), row(3))
-  f = layers.gelu_tanh(block.ffn.fc1(h.reshape(b, l, d)))
+  fc1 = block.ffn.fc1
+  if cfg.action_gelu_kernel:  # the GELU in the GEMM's registers (`wam_jax.gelu_gemm`)
+    f = gelu_gemm.apply(h, fc1.kernel[...], None if fc1.bias is None else fc1.bias[...],
+                        cfg.dtype)
+  else:
+    f = layers.gelu_tanh(fc1(h.reshape(b, l, d)))
   fc2 = block.ffn.fc2
   pending = (split(f, fc2, cfg.action_residual_splits[2]), _bias(fc2, d), table)
   return (axes.constrain(x.reshape(b, l, d), ACT), pending), slots_kv

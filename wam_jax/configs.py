@@ -89,6 +89,9 @@ class ModelConfig:
   # fewer (deviceless; not yet timed on a GPU).
   action_fused_residual: bool = False
   action_residual_splits: tuple[int, int, int] = (8, 8, 16)
+  # With `action_fused_residual`: the FFN up-projection and its GELU as one Pallas kernel
+  # (`wam_jax.gelu_gemm`), 1 kernel per layer and step fewer (deviceless; not yet timed).
+  action_gelu_kernel: bool = False
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
@@ -113,6 +116,9 @@ class ModelConfig:
     if len(self.action_residual_splits) != 3 or min(self.action_residual_splits) < 1:
       raise ValueError(f"{self.name}: action_residual_splits={self.action_residual_splits} "
                        "(o, cross o, FFN out), each >= 1")
+    if self.action_gelu_kernel and not self.action_fused_residual:
+      raise ValueError(f"{self.name}: action_gelu_kernel runs inside the fused action block "
+                       "(set action_fused_residual too)")
     if len(self.decode_splits) != 2 or min(self.decode_splits) < 1:
       raise ValueError(f"{self.name}: decode_splits={self.decode_splits} (self, cross), each >= 1")
     for field in ("align_source_block", "align_target_block", "student_block"):
