@@ -43,6 +43,7 @@ def test_unsupported_shapes_fall_back_to_jnp():
   np.testing.assert_array_equal(gelu_gemm.apply(x, w, b, jnp.float32),
                                 gelu_gemm.reference(x, w, b, jnp.float32))
   assert "kernel of 32 rows" in gelu_gemm.supports(x[:16], w[:32], 16, 16)
+  assert "256 rows" in gelu_gemm.supports(jnp.zeros((256, 64)), w, 16, 64)
   assert gelu_gemm.tile(4096, 32) == 32 and gelu_gemm.tile(48, 128) == 16
   assert gelu_gemm.tile(64, 128) == 64
 

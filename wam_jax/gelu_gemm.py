@@ -3,7 +3,7 @@
 At 32 tokens XLA runs x @ W1 as a split-K GEMM (4 splits on the H100 target) and the split
 sum, bias and GELU as a kernel of its own: 30 kernels per action step, 0.61 ms of a
 10-step chunk (H100, session 8: 2.0 us each). The splits exist for parallelism, not for
-bytes: 4 x 64 output tiles keep more SMs streaming the 8 MB weight. Here the output tiles
+bytes: 4 programs per output tile keep more SMs streaming the 8 MB weight. Here the tiles
 are narrow instead (`block_n` 32: 128 programs for N = 4096), each program streams its
 [I, block_n] weight slab through the whole input width with pipelined loads, and bias and
 GELU are applied in registers before the one store. Inference only (no backward).
@@ -40,6 +40,8 @@ def supports(x_MI, kernel_IN, block_n: int, block_k: int) -> str | None:
     return f"input width {i} against a kernel of {i_w} rows"
   if not (pow2(m) and pow2(block_n) and pow2(block_k)):
     return f"rows {m}, block_n {block_n} and block_k {block_k} must be powers of two >= 16"
+  if m > 128:  # each program holds all rows' [M, block_n] fp32 accumulator in registers
+    return f"{m} rows: more than a decode step's 128 (XLA tiles a GEMM that tall well)"
   if n % block_n or i % block_k:
     return f"widths {i} -> {n} are not multiples of blocks {block_k} -> {block_n}"
   return None
