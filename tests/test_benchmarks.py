@@ -74,6 +74,9 @@ def test_variant_parsing():
       "attention_impl": "xla", "attention_kernel": "dense"}
   assert bench_infer.parse_variant("loop_impl=pallas splits=6,11 max_block=128")[0] == {
       "action_attention_impl": "pallas", "decode_splits": (6, 11), "decode_max_block": 128}
+  assert bench_infer.parse_variant("fused=1 gelu=1 rsplits=8,8,16")[0] == {
+      "action_fused_residual": True, "action_gelu_kernel": True,
+      "action_residual_splits": (8, 8, 16)}
   with pytest.raises(ValueError, match="unknown variant key"):
     bench_infer.parse_variant("unrol=3")
 
