@@ -47,9 +47,9 @@ if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
   N="$P merge=1 fused=1 own=1"
-  set -- "$N" "$N gelu=1" "$N stage=1" "$P" "$P xla_enable_command_buffers_during_profiling=true" \
-    "$P merge=1 fused=1" "$P merge=1" "$P xla_gpu_enable_command_buffer=" \
-    "$N xla_gpu_enable_cublaslt=true" "$B"
+  set -- "$N" "$N gelu=1" "$N stage=1" "$P" \
+    "$P xla_enable_command_buffers_during_profiling=true" "$P merge=1 fused=1" "$P merge=1" \
+    "$P xla_gpu_enable_command_buffer=" "$N xla_gpu_enable_cublaslt=true" "$B"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations

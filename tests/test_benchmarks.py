@@ -174,8 +174,8 @@ def test_deviceless_gpu_kernel_count_of_the_action_loop(tmp_path):
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   subprocess.run([sys.executable, "-m", "experiments.kernel_count", "--preset", "tiny",
                   "--variants", "", "fused=1", "fused=1 gelu=1", "--out", str(out)],
-                 check=True, env=env,
-                 timeout=900, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+                 check=True, env=env, timeout=900,
+                 cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
   row, fused, gelu = (json.loads(l) for l in out.read_text().splitlines()[-3:])
   layers = configs.get("tiny").num_layers
   loop = row["loop"]
