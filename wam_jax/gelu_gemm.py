@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from wam_jax import layers
+from wam_jax import decode_attention, layers
 
 
 def reference(x_MI: jax.Array, kernel_IN: jax.Array, bias_N: jax.Array | None, dtype
@@ -87,8 +87,9 @@ def gelu_gemm(x_MI, kernel_IN, bias_N, dtype, *, block_n: int = 32, block_k: int
 
 
 def tile(n: int, most: int) -> int:
-  """The largest power-of-two block from 16 to `most` dividing n (16 if none does)."""
-  return next((b for b in (256, 128, 64, 32, 16) if b <= most and n % b == 0), 16)
+  """The largest power-of-two block from 16 to `most` (<= 128) dividing n (16 if none does:
+  `supports` then refuses it)."""
+  return decode_attention.key_block(n, most) or 16
 
 
 def apply(x_MI, kernel_IN, bias_N, dtype, *, block_n: int = 32, block_k: int = 128,
