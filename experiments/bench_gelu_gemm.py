@@ -21,7 +21,7 @@ import tyro
 
 from experiments import benchlog
 from experiments.bench_decode_attention import us_per_call
-from wam_jax import gelu_gemm, layers
+from wam_jax import layers, row_gemm
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,7 +44,7 @@ def main(a: Args) -> list[dict]:
   x = jax.random.normal(k[0], (a.rows, a.width), jnp.bfloat16)
   w = (jax.random.normal(k[1], (a.width, a.hidden)) / a.width ** 0.5).astype(jnp.bfloat16)
   b = jax.random.normal(k[2], (a.hidden,), jnp.float32)
-  ref = gelu_gemm.reference(x, w, b, jnp.bfloat16)
+  ref = row_gemm.gelu_reference(x, w, b, jnp.bfloat16)
   nbytes = 2 * (w.size + x.size + a.rows * a.hidden)
   feed = lambda fn: lambda x, w, b: fn(x, w, b)[:, :a.width]  # the chain's dependency
   xla = lambda x, w, b: layers.gelu_tanh(jnp.dot(x, w) + b.astype(jnp.bfloat16))
@@ -54,7 +54,7 @@ def main(a: Args) -> list[dict]:
   rows = [benchlog.emit(row(impl="xla", us=us, gb_s=round(nbytes / us / 1e3, 1)), a.out)]
   for bn, bk, warps, stages in itertools.product(a.block_n, a.block_k, a.warps, a.stages):
     kw = dict(block_n=bn, block_k=bk, num_warps=warps, num_stages=stages)
-    fn = lambda x, w, b, kw=kw: gelu_gemm.gelu_gemm(x, w, b, jnp.bfloat16,
+    fn = lambda x, w, b, kw=kw: row_gemm.gelu_gemm(x, w, b, jnp.bfloat16,
                                                     interpret=a.interpret, **kw)
     try:
       us = time_it(fn)

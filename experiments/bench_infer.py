@@ -65,7 +65,7 @@ def pct(xs, q):
 
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
                 "loop_impl", "impl", "kernel", "splits", "max_block", "merge", "own", "fused",
-                "gelu", "rsplits", "xla_*")
+                "gelu", "norm", "rsplits", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -98,8 +98,10 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["decode_own_split"] = bool(int(value))
     elif key == "fused":  # 1: residual adds + norms as one kernel each (`residual_norm`)
       overrides["action_fused_residual"] = bool(int(value))
-    elif key == "gelu":  # 1: the FFN up-projection and its GELU as one kernel (`gelu_gemm`)
+    elif key == "gelu":  # 1: the FFN up-projection and its GELU as one kernel (`row_gemm`)
       overrides["action_gelu_kernel"] = bool(int(value))
+    elif key == "norm":  # 1: q|k|v and cross q GEMMs leave their norms to attention (`row_gemm`)
+      overrides["action_norm_kernel"] = bool(int(value))
     elif key == "rsplits":  # their split-K GEMMs' splits: "o,cross,ffn"
       overrides["action_residual_splits"] = tuple(int(v) for v in value.split(","))
     else:

@@ -35,8 +35,9 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # time; a call fits about three): every untimed kernel change at once (the splits merged by
 # a Pallas kernel, the residual adds fused into the norms: 612 -> 494 kernels a step,
 # deviceless; self-attention's own keys in a program of their own); the same with the FFN's
-# GELU inside its GEMM (464 a step, deviceless); the same with staged inputs (kept buffers:
-# no graph re-recorded for moved inputs); the Pallas loop with splits alone (session 8's
+# GELU inside its GEMM (464 a step, deviceless); and with the q/k norms in the attention
+# kernel (404); the same with staged inputs (kept buffers: no graph re-recorded for moved
+# inputs); the Pallas loop with splits alone (session 8's
 # best; its rotation now pairs split and joined in registers); the same traced with graphs
 # on (what the host runs in the ~4 ms stall after each program's first kernels); merge and
 # fusion without the own split, then the merge alone (552); without command buffers (what
@@ -47,7 +48,7 @@ if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
   N="$P merge=1 fused=1 own=1"
-  set -- "$N" "$N gelu=1" "$N stage=1" "$P" \
+  set -- "$N" "$N gelu=1" "$N gelu=1 norm=1" "$N stage=1" "$P" \
     "$P xla_enable_command_buffers_during_profiling=true" "$P merge=1 fused=1" "$P merge=1" \
     "$P xla_gpu_enable_command_buffer=" "$N xla_gpu_enable_cublaslt=true" "$B"
 fi

@@ -173,10 +173,12 @@ def test_deviceless_gpu_kernel_count_of_the_action_loop(tmp_path):
   out = tmp_path / "kc.jsonl"
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   subprocess.run([sys.executable, "-m", "experiments.kernel_count", "--preset", "tiny",
-                  "--variants", "", "fused=1", "fused=1 gelu=1", "--out", str(out)],
+                  "--variants", "", "fused=1", "fused=1 gelu=1",
+                  "loop_impl=pallas fused=1 gelu=1", "loop_impl=pallas fused=1 gelu=1 norm=1",
+                  "--programs", "loop", "plan", "--out", str(out)],
                  check=True, env=env, timeout=900,
                  cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-  row, fused, gelu = (json.loads(l) for l in out.read_text().splitlines()[-3:])
+  row, fused, gelu, pallas, norm = (json.loads(l) for l in out.read_text().splitlines()[-5:])
   layers = configs.get("tiny").num_layers
   loop = row["loop"]
   assert loop["loop0_kernels"] <= 25 * layers
@@ -194,6 +196,11 @@ def test_deviceless_gpu_kernel_count_of_the_action_loop(tmp_path):
   kernels = gelu["loop"]["loop0_families"]
   assert sum(n for k, n in kernels.items() if k.startswith("custom-call")) == 4 * layers - 1
   assert gelu["loop"]["loop0_kernels"] <= fused["loop"]["loop0_kernels"]
+  # The q/k norms in the Pallas attention kernel: XLA's q|k|v GEMM, q/k-norm, cross-q GEMM
+  # and cross-q norm give way to two GEMM kernels a layer (404 a step at full width, bf16).
+  kernels = norm["loop"]["loop0_families"]
+  assert not any(k.startswith("input_reduce") for k in kernels)
+  assert norm["loop"]["loop0_kernels"] <= pallas["loop"]["loop0_kernels"] - 2 * layers
 
 
 def test_thunk_bench_separates_static_thunks_from_executed_kernels():

@@ -104,14 +104,16 @@ def _fallback(q_BLHK, k_BSHK, mask, why) -> str:
 
 
 def _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B=None, extra_kv=None, mask=None, rope=None,
-            options=None):
+            options=None, norms=(None, None)):
   """The decode kernel's output — the Triton kernel where the program runs on CUDA,
   interpreted elsewhere (CPU tests) — or None where it rejects the inputs (reported once).
-  `options`: `decode_attention.attend`'s kernel settings (k_splits, max_block, ...)."""
-  options = dict(options or {})
+  `options`: `decode_attention.attend`'s kernel settings (k_splits, max_block, ...);
+  `norms`: its (q_norm, k_norm)."""
+  options = dict(options or {}, q_norm=norms[0], k_norm=norms[1])
   extra_k = () if extra_kv is None else (extra_kv[0],)
   why = "a dense mask" if mask is not None else decode_attention.supports(
-      q_BLHK, k_BSHK, *extra_k, k_splits=options.get("k_splits", 1), rope=rope is not None)
+      q_BLHK, k_BSHK, *extra_k, k_splits=options.get("k_splits", 1), rope=rope is not None,
+      own_norm=norms[1] is not None)
   if why:
     _fallback(decode_attention.unplane(q_BLHK), decode_attention.unplane(k_BSHK), mask,
               f"Pallas: {why}")
@@ -122,21 +124,32 @@ def _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B=None, extra_kv=None, mask=None,
   return jax.lax.platform_dependent(cuda=lambda: run(False), default=lambda: run(True))
 
 
+def _normed(x, norm: decode_attention.RowNorm | None) -> jax.Array:
+  """An operand as a plain array, normed in jnp if `norm` is given (the kernel would norm it
+  on chip)."""
+  x = decode_attention.unplane(x)
+  return x if norm is None else norm.apply(x)
+
+
 def sdpa(q_BLHK, k_BSHK, v_BSHK, mask=None, implementation: str | None = None,
-         kv_lengths_B=None, decode=None):
+         kv_lengths_B=None, decode=None, q_norm=None):
   """`jax.nn.dot_product_attention`, or the Pallas decode kernel for "pallas" (inference).
 
   "cudnn" and "pallas" fall back to XLA for shapes they reject. The rejection happens at
   trace time (odd sequence lengths for cuDNN, a mask or non-power-of-two tiles for Pallas),
   so the fallback costs nothing at run time; each rejected shape is reported once.
-  `decode`: the Pallas kernel's settings (`decode_attention.attend` keywords).
+  `decode`: the Pallas kernel's settings (`decode_attention.attend` keywords). `q_norm`: q
+  comes unnormed (`decode_attention.RowNorm`).
   """
   kwargs = dict(mask=mask, key_value_seq_lengths=kv_lengths_B)
   if implementation == "pallas":
-    out = _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B, mask=mask, options=decode)
+    out = _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B, mask=mask, options=decode,
+                  norms=(q_norm, None))
     if out is not None:
       return out
     implementation = "xla"
+  if q_norm is not None:
+    q_BLHK = _normed(q_BLHK, q_norm)
   if implementation == "cudnn":
     try:
       return jax.nn.dot_product_attention(q_BLHK, k_BSHK, v_BSHK, implementation="cudnn", **kwargs)
@@ -170,20 +183,22 @@ def directed_attention(q_BLHK: jax.Array, k_BSHK: jax.Array, v_BSHK: jax.Array,
 
 
 def cached_attention(q_BLHK, prefix_kv, own_kv, implementation: str | None = None, rope=None,
-                     decode=None):
+                     decode=None, norms=(None, None)):
   """Queries that may attend to every cached prefix key and to their own keys (the action
   rows of the action loop: ALLOWED[ACTION] covers the whole prefill layout). "pallas" reads
   both key sets where they lie — q and the own K/V may be `decode_attention.plane`s of the
   arrays that computed them; anything else attends to their concatenation.
 
   `rope` = (cos, sin) of the query tokens: q and the own keys are given unrotated (the
-  cached keys rotated), and are rotated here — by the kernel, on chip, for "pallas"."""
+  cached keys rotated), and are rotated here — by the kernel, on chip, for "pallas".
+  `norms` = (q_norm, k_norm): q and the own keys come unnormed (`decode_attention.RowNorm`)."""
   if implementation == "pallas":
-    out = _pallas(q_BLHK, *prefix_kv, extra_kv=own_kv, rope=rope, options=decode)
+    out = _pallas(q_BLHK, *prefix_kv, extra_kv=own_kv, rope=rope, options=decode, norms=norms)
     if out is not None:
       return out
     implementation = "xla"
-  q_BLHK, k_own, v_own = map(decode_attention.unplane, (q_BLHK, *own_kv))
+  q_BLHK, k_own = _normed(q_BLHK, norms[0]), _normed(own_kv[0], norms[1])
+  v_own = decode_attention.unplane(own_kv[1])
   if rope is not None:
     q_BLHK, k_own = (rotary.apply(x, *rope) for x in (q_BLHK, k_own))
   cat = lambda a, b: jnp.concatenate([a, b.astype(a.dtype)], axis=1)
@@ -192,14 +207,14 @@ def cached_attention(q_BLHK, prefix_kv, own_kv, implementation: str | None = Non
 
 
 def cross_attention(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B, implementation: str | None = None,
-                    decode=None):
+                    decode=None, q_norm=None):
   """Attention to a context whose first `kv_lengths_B` tokens are real (the rest padding).
 
   Contexts are laid out valid-first, so a length replaces a mask: cuDNN's padding-mask path,
   no [B, 1, L, S] tensor (cuDNN rejects a key mask broadcast over queries).
   """
   return sdpa(q_BLHK, k_BSHK, v_BSHK, implementation=implementation,
-              kv_lengths_B=kv_lengths_B.astype(jnp.int32), decode=decode)
+              kv_lengths_B=kv_lengths_B.astype(jnp.int32), decode=decode, q_norm=q_norm)
 
 
 def training_layout(tokens_per_frame: int, num_future: int, horizon: int) -> Layout:

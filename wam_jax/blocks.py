@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from wam_jax import attention, axes, gelu_gemm, layers, residual_norm, rope
+from wam_jax import attention, axes, decode_attention, layers, residual_norm, rope, row_gemm
 from wam_jax.configs import ModelConfig
 
 ACT = (axes.BATCH, axes.SEQ, axes.EMBED)
@@ -245,13 +246,41 @@ def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg
                                      q_layout, k_layout, cfg.attention_kernel, impl)
     return o, slots_kv
   # The directed mask lets the action rows see every key: one unmasked call. q and k come
-  # normed, not rotated: the decode kernel rotates them on chip.
+  # normed (or with `action_norm_kernel`, raw, with their norms' inputs), not rotated: the
+  # decode kernel norms and rotates them on chip.
   assert attention.group_plan(q_layout, k_layout) == (((0, l), ((0, attention.length(k_layout)),)),)
-  qk, v_src = block.self_attn.query_key_value(h_BLD, joint=True)
-  prefix = tuple(x.astype(qk.dtype) for x in slots_kv)
-  o = attention.cached_attention((qk, 0), prefix, ((qk, 1), v_src), impl,
-                                 rope=(action.cos, action.sin), decode=cfg.decode_kernel(0))
+  attn = block.self_attn
+  normed = (cfg.action_norm_kernel and attn.qkv is not None
+            and _norm_gemm(attn.qkv, attn.norm_qk, h_BLD, 3, cfg))
+  if normed:
+    y, (q_norm, k_norm) = normed
+    q, own_kv, norms = (y, 0), ((y, 1), (y, 2)), (q_norm, k_norm)
+  else:
+    qk, v_src = attn.query_key_value(h_BLD, joint=True)
+    q, own_kv, norms = (qk, 0), ((qk, 1), v_src), (None, None)
+  prefix = tuple(x.astype(q[0].dtype) for x in slots_kv)
+  o = attention.cached_attention(q, prefix, own_kv, impl, rope=(action.cos, action.sin),
+                                 decode=cfg.decode_kernel(0), norms=norms)
   return o, slots_kv
+
+
+def _norm_gemm(lin, norm, h_BLD, planes: int, cfg: ModelConfig):
+  """`lin` (q|k|v or cross q) as `row_gemm.norm_gemm`: (y [B, L, G, H, K], the
+  `decode_attention.RowNorm`s of its first planes by `norm`'s scales), or None where its
+  shapes do not fit the kernel's tiles."""
+  b, l, d = h_BLD.shape
+  x, w = h_BLD.reshape(b * l, d), lin.kernel[...]
+  blocks = row_gemm.norm_blocks(x, w, planes)
+  if blocks is None:
+    return None
+  y, sums = row_gemm.norm(x, w, None if lin.bias is None else lin.bias[...], cfg.dtype, planes,
+                          blocks)
+  width = w.shape[-1] // planes
+  scales = norm.scale[...].reshape(-1, width)  # RMSNormPair: [2, I]; RMSNorm: [I] (bitcasts)
+  eps = np.ravel(norm.eps)
+  norms = tuple(decode_attention.RowNorm(sums, g, width // blocks["block_n"], scales,
+                                         float(eps[g])) for g in range(len(scales)))
+  return y.reshape(b, l, planes, -1, cfg.head_dim), norms
 
 
 def no_pending(cfg: ModelConfig, rows: int):
@@ -304,13 +333,19 @@ def fused_action_block(block: DiTBlock, carry, action: Stream, slots_kv, ctx_kv,
   x, h = norm(split(o, block.self_attn.o, j_o), block.self_attn.o, x, row(2),
               residual_norm.Rows(n3.scale[...]), residual_norm.Rows(n3.bias[...]), n3.eps)
   impl = cfg.action_attention_impl or cfg.attention_impl
-  q = block.cross_attn.query(h.reshape(b, l, d))
+  cross = block.cross_attn
+  normed = cfg.action_norm_kernel and _norm_gemm(cross.q, cross.norm_q, h.reshape(b, l, d), 1,
+                                                 cfg)
+  if normed:
+    q, q_norm = normed[0][:, :, 0], normed[1][0]
+  else:
+    q, q_norm = cross.query(h.reshape(b, l, d)), None
   c = attention.cross_attention(q, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
-                                cfg.decode_kernel(1))
+                                cfg.decode_kernel(1), q_norm=q_norm)
   x, h = norm(split(c, block.cross_attn.o, j_c), block.cross_attn.o, x, None, row(4, True), row(3))
   fc1 = block.ffn.fc1
-  if cfg.action_gelu_kernel:  # the GELU in the GEMM's registers (`wam_jax.gelu_gemm`)
-    f = gelu_gemm.apply(h, fc1.kernel[...], None if fc1.bias is None else fc1.bias[...],
+  if cfg.action_gelu_kernel:  # the GELU in the GEMM's registers (`wam_jax.row_gemm`)
+    f = row_gemm.gelu(h, fc1.kernel[...], None if fc1.bias is None else fc1.bias[...],
                         cfg.dtype)
   else:
     f = layers.gelu_tanh(fc1(h.reshape(b, l, d)))

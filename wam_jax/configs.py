@@ -90,8 +90,12 @@ class ModelConfig:
   action_fused_residual: bool = False
   action_residual_splits: tuple[int, int, int] = (8, 8, 16)
   # With `action_fused_residual`: the FFN up-projection and its GELU as one Pallas kernel
-  # (`wam_jax.gelu_gemm`), 1 kernel per layer and step fewer (deviceless; not yet timed).
+  # (`wam_jax.row_gemm`), 1 kernel per layer and step fewer (deviceless; not yet timed).
   action_gelu_kernel: bool = False
+  # With `action_fused_residual` and the Pallas loop: the q|k|v and cross-attention q
+  # projections as Pallas GEMMs that leave their RMSNorms to the attention kernel
+  # (`row_gemm.norm_gemm`), 2 kernels per layer and step fewer (deviceless; not yet timed).
+  action_norm_kernel: bool = False
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
@@ -119,6 +123,10 @@ class ModelConfig:
     if self.action_gelu_kernel and not self.action_fused_residual:
       raise ValueError(f"{self.name}: action_gelu_kernel runs inside the fused action block "
                        "(set action_fused_residual too)")
+    if self.action_norm_kernel and (self.action_kv_slots or not self.action_fused_residual):
+      raise ValueError(f"{self.name}: action_norm_kernel leaves the q/k norms to the Pallas "
+                       "decode kernel inside the fused action block (set "
+                       "action_attention_impl='pallas' and action_fused_residual too)")
     if len(self.decode_splits) != 2 or min(self.decode_splits) < 1:
       raise ValueError(f"{self.name}: decode_splits={self.decode_splits} (self, cross), each >= 1")
     for field in ("align_source_block", "align_target_block", "student_block"):

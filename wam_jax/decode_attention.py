@@ -16,12 +16,14 @@ kernels per action step at 30 layers; not yet timed).
 The keys may come as two sets read where they lie — the cached prefix and the step's own
 rows — so the action loop writes no K/V into a joint buffer (2 kernels per layer and step);
 q and the own keys may arrive unrotated and are rotated on chip (`rope`: one kernel per
-layer and step less). Inference only (no backward). Letters: B batch, L queries, S keys,
-H heads, K head dim, J key splits.
+layer and step less), and unnormed, their RMSNorms applied on chip from the GEMM's per-tile
+sums of squares (`RowNorm`: one kernel per layer and attention less). Inference only (no
+backward). Letters: B batch, L queries, S keys, H heads, K head dim, J key splits.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
@@ -31,6 +33,45 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 _NEG = -0.7 * float(jnp.finfo(jnp.float32).max)  # masked logit: exp underflows to 0, no inf-inf
+
+
+@dataclasses.dataclass(frozen=True)
+class RowNorm:
+  """An RMSNorm over all heads of q or of the own keys, applied here on the raw projection:
+  its rows' sums of squares come per column tile of the GEMM that made it
+  (`row_gemm.norm_gemm`), so no kernel of its own normalises them. `sums` [G, P, M]: plane
+  `plane`'s first `tiles` entries of axis 1 are summed; its scale is row `plane` of `scale`
+  [G', H * K] (the table is passed whole: a sliced row would be a copy kernel of its own)."""
+
+  sums: jax.Array
+  plane: int
+  tiles: int
+  scale: jax.Array
+  eps: float
+
+  def apply(self, x_BLHK: jax.Array) -> jax.Array:
+    """The norm in jnp (where the kernel is not used): `layers.rms_norm` of x's heads."""
+    b, l, h, d = x_BLHK.shape
+    total = self.sums[self.plane, :self.tiles].sum(0).reshape(b, l)
+    x = x_BLHK.astype(jnp.float32) * jax.lax.rsqrt(total / (h * d) + self.eps)[..., None, None]
+    scale = self.scale[self.plane].reshape(h, d).astype(jnp.float32)
+    return (x * scale).astype(x_BLHK.dtype)
+
+  def inputs(self, l: int, d: int):
+    """(BlockSpecs, args) of a (batch, head, split) program: the [P, L] sums of its batch
+    row's tokens, the [K] scale of its head."""
+    p = self.sums.shape[1]
+    return ([pl.BlockSpec((None, p, l), lambda bi, hi, j: (self.plane, 0, bi)),
+             pl.BlockSpec((None, d), lambda bi, hi, j: (self.plane, hi))],
+            [self.sums, self.scale])
+
+
+def _normed(x_LK, sums_PL, scale_K, tiles: int, width: int, eps: float):
+  """`layers.rms_norm` of a tile of a wider row, its rows' sums of squares given."""
+  valid = (jnp.arange(sums_PL.shape[0]) < tiles)[:, None]
+  mean_L = jnp.sum(jnp.where(valid, sums_PL, 0.0), axis=0) / width
+  x = x_LK.astype(jnp.float32) * jax.lax.rsqrt(mean_L + eps)[:, None]
+  return (x * scale_K.astype(jnp.float32)[None]).astype(x_LK.dtype)
 
 
 def key_block(num_keys: int, max_block: int = 64) -> int | None:
@@ -61,7 +102,8 @@ def _shape(x) -> tuple[int, ...]:
   return src.shape[:2] + src.shape[3:]
 
 
-def supports(q_BLHK, *k_BSHK, k_splits: int = 1, rope: bool = False) -> str | None:
+def supports(q_BLHK, *k_BSHK, k_splits: int = 1, rope: bool = False,
+             own_norm: bool = False) -> str | None:
   """None if the kernel takes these queries and key sets (arrays or `plane`s), else why not
   (callers fall back to XLA)."""
   _, l, h, d = _shape(q_BLHK)
@@ -70,6 +112,8 @@ def supports(q_BLHK, *k_BSHK, k_splits: int = 1, rope: bool = False) -> str | No
     return f"queries {l} and head dim {d} must be powers of two >= 16 (Triton tiles)"
   if rope and (len(k_BSHK) < 2 or _shape(k_BSHK[-1])[1] != l):
     return "rotary keys must be a last key set of one key per query"
+  if own_norm and (len(k_BSHK) < 2 or _shape(k_BSHK[-1])[1] != l):
+    return "normed own keys must be a last key set of one key per query"
   for i, k in enumerate(map(_shape, k_BSHK)):
     splits = k_splits if i == 0 else 1  # later sets go whole to the last split
     if k[2] != h:
@@ -93,21 +137,27 @@ def _rotate(x_LK, cos_LJ, sin_LJ):
   return rotated.reshape(l, d).astype(x_LK.dtype)
 
 
-def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count, own_split):
+def _kernel(*refs, num_sets, masked, rotary, q_norm, k_norm, scale, max_block, split_count,
+            own_split):
   """One (batch, head, key split) program: online softmax over its keys, set by set.
 
   The first set is split `split_count` ways; a later set is read by the last of those
   programs or, with `own_split`, by a program of its own after them (so no program streams
   two sets one after the other: the kernel's latency is one set's). `rotary`: q and the last
   set's keys (one per query) arrive unrotated, with the queries' [L, K/2] cos/sin tables,
-  and are rotated here."""
+  and are rotated here. `q_norm` / `k_norm` = (tiles, width, eps): q / the last set's keys
+  arrive unnormed, with their `RowNorm` inputs, and are normed here (before any rotation)."""
   q_ref, kv_refs = refs[0], refs[1:1 + 2 * num_sets]
   rest = list(refs[1 + 2 * num_sets:])
   len_ref = rest.pop(0) if masked else None
   cos_ref, sin_ref = (rest.pop(0), rest.pop(0)) if rotary else (None, None)
+  qs_ref, qw_ref = (rest.pop(0), rest.pop(0)) if q_norm else (None, None)
+  ks_ref, kw_ref = (rest.pop(0), rest.pop(0)) if k_norm else (None, None)
   o_ref, *stat_refs = rest
   l, d = q_ref.shape
   q_LK = q_ref[...]
+  if q_norm:
+    q_LK = _normed(q_LK, qs_ref[...], qw_ref[...], *q_norm)
   if rotary:
     q_LK = _rotate(q_LK, cos_ref[...], sin_ref[...])
   carry = (jnp.zeros((l, d), jnp.float32), jnp.full((l,), _NEG, jnp.float32),
@@ -118,13 +168,15 @@ def _kernel(*refs, num_sets, masked, rotary, scale, max_block, split_count, own_
     block = key_block(n, max_block)
     start = split * n if s == 0 else 0  # the first set is split; later ones read whole
     stop = start + n if len_ref is None else jnp.minimum(start + n, len_ref[...])
-    own = rotary and s == num_sets - 1
+    last = num_sets > 1 and s == num_sets - 1
 
     def body(i, carry):  # traced within this iteration: no late-binding closure
       o_LK, m_L, s_L = carry
       rows = pl.ds(i * block, block)
       k_SK = k_ref[rows, :]
-      if own:
+      if k_norm and last:
+        k_SK = _normed(k_SK, ks_ref[:, rows], kw_ref[...], *k_norm)
+      if rotary and last:
         k_SK = _rotate(k_SK, cos_ref[rows, :], sin_ref[rows, :])
       logits_LS = jnp.einsum("lk,sk->ls", q_LK, k_SK, preferred_element_type=jnp.float32) * scale
       if len_ref is not None:
@@ -186,6 +238,7 @@ def merge(o_BHJLK, m_BHJL, s_BHJL, dtype, *, kernel: bool = False, interpret: bo
 def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_kv=None, *,
            rope=None, k_splits: int = 1, max_block: int = 64, num_warps: int = 4,
            num_stages: int = 2, merge_kernel: bool = False, own_split: bool = False,
+           q_norm: RowNorm | None = None, k_norm: RowNorm | None = None,
            interpret: bool = False) -> jax.Array:
   """softmax(q k^T / sqrt(K)) v over the first `kv_lengths_B` keys (all if None), and over
   the keys of `extra_kv` = (k, v) after them if given: [B, L, H, K]. Any operand may be a
@@ -198,11 +251,13 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   A row with no valid key returns zeros (XLA's masked softmax would return the mean of v).
   `merge_kernel`: merge the key splits in a second Pallas kernel instead of XLA's two.
   `own_split`: each later key set is a split of its own, not the last split's second task.
+  `q_norm` / `k_norm`: q / the `extra_kv` keys come unnormed and are normed on chip.
   """
   sets = [(k_BSHK, v_BSHK)] + ([] if extra_kv is None else [tuple(extra_kv)])
   if kv_lengths_B is not None and extra_kv is not None:
     raise ValueError("decode attention: key lengths apply to a single key set")
-  why = supports(q_BLHK, *(k for k, _ in sets), k_splits=k_splits, rope=rope is not None)
+  why = supports(q_BLHK, *(k for k, _ in sets), k_splits=k_splits, rope=rope is not None,
+                 own_norm=k_norm is not None)
   if why:
     raise ValueError(f"decode attention: {why}")
   b, l, h, d = _shape(q_BLHK)
@@ -229,6 +284,12 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
     in_specs += [pl.BlockSpec((l, d // 2), lambda bi, hi, j: (0, 0))] * 2
     # Host tables stay numpy: constants of the program, not a kernel per call.
     args += [t.reshape(l, d // 2).astype(np.float32) for t in rope]
+  norms = {}
+  for name, norm in (("q_norm", q_norm), ("k_norm", k_norm)):
+    norms[name] = None if norm is None else (norm.tiles, norm.scale.shape[-1], norm.eps)
+    if norm is not None:
+      specs, inputs = norm.inputs(l, d)
+      in_specs, args = in_specs + specs, args + inputs
   dtype = q_src.dtype
   if programs == 1:
     out_shape = [jax.ShapeDtypeStruct((b, l, h, d), dtype)]
@@ -240,7 +301,7 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
     out_specs = [pl.BlockSpec((None, None, None, l, d), lambda bi, hi, j: (bi, hi, j, 0, 0)),
                  stat_spec, stat_spec]
   kernel = functools.partial(_kernel, num_sets=len(sets), masked=lengths is not None,
-                             rotary=rope is not None,
+                             rotary=rope is not None, **norms,
                              scale=d ** -0.5, max_block=max_block, split_count=k_splits,
                              own_split=own_split)
   outs = pl.pallas_call(

@@ -1,0 +1,193 @@
+"""GEMMs of a decode step's few rows as one Pallas (Triton) kernel, epilogue in registers.
+
+At 32 tokens XLA runs x @ W as a split-K GEMM (4-8 splits on the H100 target) and the split
+sum with whatever follows it as a kernel of its own: for the FFN up-projection its GELU
+(30 kernels per action step, 0.61 ms of a 10-step chunk; H100, session 8: 2.0 us each), for
+the q|k|v and cross-attention q projections their RMSNorms (60 more). The splits exist for
+parallelism, not for bytes. Here the tiles are narrow instead (`block_n` 32: 128 programs
+for N = 4096, 288 for q|k|v), each program streams its [I, block_n] weight slab through the
+whole input width with pipelined loads, and the epilogue runs before the one store:
+
+* `gelu_gemm`: bias and GELU.
+* `norm_gemm`: bias, and each row's sum of squares over the tile as a second output. An
+  RMSNorm spans all heads (Wan's qk-norm), wider than any tile, so the norm itself is left
+  to the attention kernel that reads q and k anyway (`decode_attention.RowNorm`), which
+  sums the tiles' partial sums: [planes, tiles, rows], a few KB.
+
+Inference only (no backward). Letters: M rows (batch x tokens), I input width, N output
+width, G planes (q|k|v: 3), P tiles per plane (padded to a power of two), D a plane's width.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
+
+from wam_jax import decode_attention, layers
+
+
+def _product(x_MI, kernel_IN, bias_N, dtype) -> jax.Array:
+  y = jnp.dot(x_MI.astype(dtype), kernel_IN.astype(dtype), preferred_element_type=jnp.float32)
+  return y if bias_N is None else y + bias_N.astype(jnp.float32)
+
+
+def gelu_reference(x_MI, kernel_IN, bias_N, dtype) -> jax.Array:
+  """`gelu_gemm`'s math in jnp: GELU(x @ W + b), accumulated and activated in fp32."""
+  return layers.gelu_tanh(_product(x_MI, kernel_IN, bias_N, dtype)).astype(dtype)
+
+
+def padded_tiles(width: int, block_n: int) -> int:
+  """Axis 1 of `norm_gemm`'s sums: a plane's tiles, rounded up to a power of two (Triton
+  loads power-of-two blocks; the attention kernel masks the rest)."""
+  p = 1
+  while p < width // block_n:
+    p *= 2
+  return p
+
+
+def norm_reference(x_MI, kernel_IN, bias_N, dtype, planes: int, block_n: int = 32):
+  """`norm_gemm`'s math in jnp: (y [M, N] `dtype`, sums [G, P, M] fp32), each tile's sum
+  of squares of the rounded y (unwritten padding: zeros here)."""
+  y = _product(x_MI, kernel_IN, bias_N, dtype).astype(dtype)
+  m, n = y.shape
+  tiles = n // planes // block_n
+  sq = jnp.square(y.astype(jnp.float32)).reshape(m, planes, tiles, block_n).sum(-1)
+  sums = jnp.zeros((planes, padded_tiles(n // planes, block_n), m), jnp.float32)
+  return y, sums.at[:, :tiles].set(sq.transpose(1, 2, 0))
+
+
+def supports(x_MI, kernel_IN, block_n: int, block_k: int, planes: int = 1) -> str | None:
+  """None if the kernels take these shapes, else why not (callers fall back to XLA)."""
+  (m, i), (i_w, n) = x_MI.shape, kernel_IN.shape
+  pow2 = lambda v: v >= 16 and v & (v - 1) == 0
+  if i != i_w:
+    return f"input width {i} against a kernel of {i_w} rows"
+  if not (pow2(m) and pow2(block_n) and pow2(block_k)):
+    return f"rows {m}, block_n {block_n} and block_k {block_k} must be powers of two >= 16"
+  if m > 128:  # each program holds all rows' [M, block_n] fp32 accumulator in registers
+    return f"{m} rows: more than a decode step's 128 (XLA tiles a GEMM that tall well)"
+  if n % (planes * block_n) or i % block_k:
+    return (f"widths {i} -> {n} ({planes} planes) are not multiples of blocks "
+            f"{block_k} -> {block_n}")
+  return None
+
+
+def _accumulate(x_ref, w_ref, b_ref, block_k: int) -> jax.Array:
+  """One [M, block_n] output tile in fp32: the input width in `block_k` steps, plus bias."""
+  m, i = x_ref.shape
+
+  def step(k, acc_MN):
+    x_MK = x_ref[:, pl.ds(k * block_k, block_k)]
+    w_KN = w_ref[pl.ds(k * block_k, block_k), :]
+    return acc_MN + jnp.dot(x_MK, w_KN, preferred_element_type=jnp.float32)
+
+  acc_MN = jax.lax.fori_loop(0, i // block_k, step, jnp.zeros((m, w_ref.shape[-1]), jnp.float32))
+  return acc_MN if b_ref is None else acc_MN + b_ref[...].astype(jnp.float32)[None]
+
+
+def _gelu_kernel(*refs, block_k: int, bias: bool):
+  x_ref, w_ref, *rest = refs
+  b_ref, o_ref = rest if bias else (None, *rest)
+  o_ref[...] = layers.gelu_tanh(_accumulate(x_ref, w_ref, b_ref, block_k)).astype(o_ref.dtype)
+
+
+def _norm_kernel(*refs, block_k: int, bias: bool):
+  x_ref, w_ref, *rest = refs
+  b_ref, o_ref, s_ref = rest if bias else (None, *rest)
+  y_MN = _accumulate(x_ref, w_ref, b_ref, block_k).astype(o_ref.dtype)
+  o_ref[...] = y_MN
+  s_ref[...] = jnp.sum(jnp.square(y_MN.astype(jnp.float32)), axis=1)
+
+
+def _call(kernel, name, x_MI, kernel_IN, bias_N, dtype, out_specs, out_shape, *, block_n,
+          block_k, num_warps, num_stages, interpret):
+  (m, i), n = x_MI.shape, kernel_IN.shape[-1]
+  in_specs = [pl.BlockSpec((m, i), lambda j: (0, 0)),
+              pl.BlockSpec((i, block_n), lambda j: (0, j))]
+  args = [x_MI.astype(dtype), kernel_IN.astype(dtype)]
+  if bias_N is not None:
+    in_specs.append(pl.BlockSpec((block_n,), lambda j: (j,)))
+    args.append(bias_N)
+  return pl.pallas_call(
+      functools.partial(kernel, block_k=block_k, bias=bias_N is not None),
+      grid=(n // block_n,), in_specs=in_specs, out_specs=out_specs, out_shape=out_shape,
+      interpret=interpret, name=name,
+      compiler_params=plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages),
+  )(*args)
+
+
+def gelu_gemm(x_MI, kernel_IN, bias_N, dtype, *, block_n: int = 32, block_k: int = 128,
+              num_warps: int = 4, num_stages: int = 3, interpret: bool = False) -> jax.Array:
+  """`gelu_reference` as one kernel, one program per `block_n` output columns: [M, N]."""
+  why = supports(x_MI, kernel_IN, block_n, block_k)
+  if why:
+    raise ValueError(f"gelu_gemm: {why}")
+  m, n = x_MI.shape[0], kernel_IN.shape[-1]
+  return _call(_gelu_kernel, "gelu_gemm", x_MI, kernel_IN, bias_N, dtype,
+               pl.BlockSpec((m, block_n), lambda j: (0, j)),
+               jax.ShapeDtypeStruct((m, n), dtype), block_n=block_n, block_k=block_k,
+               num_warps=num_warps, num_stages=num_stages, interpret=interpret)
+
+
+def norm_gemm(x_MI, kernel_IN, bias_N, dtype, planes: int, *, block_n: int = 32,
+              block_k: int = 128, num_warps: int = 4, num_stages: int = 3,
+              interpret: bool = False):
+  """`norm_reference` as one kernel: (y [M, N] `dtype`, sums [G, P, M] fp32, rows >= N / G /
+  block_n of axis 1 unwritten)."""
+  why = supports(x_MI, kernel_IN, block_n, block_k, planes)
+  if why:
+    raise ValueError(f"norm_gemm: {why}")
+  m, n = x_MI.shape[0], kernel_IN.shape[-1]
+  tiles = n // planes // block_n
+  out_specs = [pl.BlockSpec((m, block_n), lambda j: (0, j)),
+               pl.BlockSpec((None, None, m), lambda j: (j // tiles, j % tiles, 0))]
+  out_shape = [jax.ShapeDtypeStruct((m, n), dtype), jax.ShapeDtypeStruct(
+      (planes, padded_tiles(n // planes, block_n), m), jnp.float32)]
+  return _call(_norm_kernel, "norm_gemm", x_MI, kernel_IN, bias_N, dtype, out_specs,
+               out_shape, block_n=block_n, block_k=block_k, num_warps=num_warps,
+               num_stages=num_stages, interpret=interpret)
+
+
+def tile(n: int, most: int) -> int:
+  """The largest power-of-two block from 16 to `most` (<= 128) dividing n (16 if none does:
+  `supports` then refuses it)."""
+  return decode_attention.key_block(n, most) or 16
+
+
+def _blocks(x_MI, kernel_IN, planes, block_n, block_k) -> dict:
+  i, n = kernel_IN.shape
+  return dict(block_n=tile(n // planes, block_n), block_k=tile(i, block_k))
+
+
+def _dispatch(run):
+  """The Triton kernel on CUDA, interpreted elsewhere (CPU tests)."""
+  return jax.lax.platform_dependent(cuda=lambda: run(False), default=lambda: run(True))
+
+
+def gelu(x_MI, kernel_IN, bias_N, dtype, *, block_n: int = 32, block_k: int = 128,
+         **options) -> jax.Array:
+  """`gelu_gemm`, or jnp where the shapes do not fit Triton's tiles. Blocks shrink to what
+  divides the widths."""
+  blocks = _blocks(x_MI, kernel_IN, 1, block_n, block_k)
+  if supports(x_MI, kernel_IN, **blocks):
+    return gelu_reference(x_MI, kernel_IN, bias_N, dtype)
+  return _dispatch(lambda interpret: gelu_gemm(x_MI, kernel_IN, bias_N, dtype,
+                                               interpret=interpret, **blocks, **options))
+
+
+def norm_blocks(x_MI, kernel_IN, planes: int, block_n: int = 32, block_k: int = 128
+                ) -> dict | None:
+  """`norm_gemm`'s blocks for these shapes, or None where they do not fit its tiles (the
+  caller then keeps XLA's GEMM and norm)."""
+  blocks = _blocks(x_MI, kernel_IN, planes, block_n, block_k)
+  return None if supports(x_MI, kernel_IN, planes=planes, **blocks) else blocks
+
+
+def norm(x_MI, kernel_IN, bias_N, dtype, planes: int, blocks: dict, **options):
+  """`norm_gemm` with `norm_blocks`' blocks."""
+  return _dispatch(lambda interpret: norm_gemm(x_MI, kernel_IN, bias_N, dtype, planes,
+                                               interpret=interpret, **blocks, **options))
