@@ -55,7 +55,7 @@ def main(a: Args) -> list[dict]:
   for bn, bk, warps, stages in itertools.product(a.block_n, a.block_k, a.warps, a.stages):
     kw = dict(block_n=bn, block_k=bk, num_warps=warps, num_stages=stages)
     fn = lambda x, w, b, kw=kw: row_gemm.gelu_gemm(x, w, b, jnp.bfloat16,
-                                                    interpret=a.interpret, **kw)
+                                                   interpret=a.interpret, **kw)
     try:
       us = time_it(fn)
       err = float(jnp.abs(fn(x, w, b).astype(jnp.float32) - ref.astype(jnp.float32)).max())

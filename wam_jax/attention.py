@@ -148,8 +148,7 @@ def sdpa(q_BLHK, k_BSHK, v_BSHK, mask=None, implementation: str | None = None,
     if out is not None:
       return out
     implementation = "xla"
-  if q_norm is not None:
-    q_BLHK = _normed(q_BLHK, q_norm)
+  q_BLHK = _normed(q_BLHK, q_norm)
   if implementation == "cudnn":
     try:
       return jax.nn.dot_product_attention(q_BLHK, k_BSHK, v_BSHK, implementation="cudnn", **kwargs)

@@ -346,7 +346,7 @@ def fused_action_block(block: DiTBlock, carry, action: Stream, slots_kv, ctx_kv,
   fc1 = block.ffn.fc1
   if cfg.action_gelu_kernel:  # the GELU in the GEMM's registers (`wam_jax.row_gemm`)
     f = row_gemm.gelu(h, fc1.kernel[...], None if fc1.bias is None else fc1.bias[...],
-                        cfg.dtype)
+                      cfg.dtype)
   else:
     f = layers.gelu_tanh(fc1(h.reshape(b, l, d)))
   fc2 = block.ffn.fc2
