@@ -90,12 +90,10 @@ def _model(dtype: str, impl: str) -> WorldActionModel:
   return model
 
 
-@pytest.mark.parametrize("dtype,impl", [("float32", "xla"), ("bfloat16", "pallas")])
-def test_fused_action_velocity_equals_unfused(dtype, impl):
-  """The action expert's velocity with the fused kernels equals the XLA composition, in the
-  training layout (a layer scan) and in the serving layout (per-layer weights): to fp32
-  rounding in fp32, to bf16 rounding in bf16 (the unfused path rounds each projection)."""
-  model = _model(dtype, impl)
+def velocity_in_both_layouts(model: WorldActionModel, tol: float, **overrides):
+  """Asserts the action velocity with config `overrides` equals `model`'s as it is, in the
+  training layout (a layer scan) and in the serving layout (per-layer weights), to `tol` of
+  the largest value; returns the served model."""
   base = model.config
   obs = observation(example_batch(base, 2, seed=1))
   cache = inference.prefill(model, obs)
@@ -103,13 +101,22 @@ def test_fused_action_velocity_equals_unfused(dtype, impl):
   sigma = jnp.broadcast_to(jnp.linspace(0.1, 0.9, base.action_horizon), x.shape[:2])
   ref = model.action_velocity(cache, x, sigma)
   assert float(jnp.abs(ref).max()) > 1.0
-  model.config = dataclasses.replace(base, action_fused_residual=True)
+  model.config = dataclasses.replace(base, **overrides)
   served = serving.prepare(model)
-  tol = 1e-5 if dtype == "float32" else 2e-2
   for m, c in ((model, cache), (served, inference.prefill(served, obs))):
     got = m.action_velocity(c, x, sigma)
     err = float(jnp.abs(got - ref).max() / jnp.abs(ref).max())
     assert err < tol, err
+  return served
+
+
+@pytest.mark.parametrize("dtype,impl", [("float32", "xla"), ("bfloat16", "pallas")])
+def test_fused_action_velocity_equals_unfused(dtype, impl):
+  """The action expert's velocity with the fused kernels equals the XLA composition in both
+  layouts: to fp32 rounding in fp32, to bf16 rounding in bf16 (the unfused path rounds each
+  projection)."""
+  velocity_in_both_layouts(_model(dtype, impl), 1e-5 if dtype == "float32" else 2e-2,
+                           action_fused_residual=True)
 
 
 def test_fused_planner_is_traced_once_and_matches():

@@ -1,15 +1,13 @@
-"""The FFN up-projection + GELU kernel, and the fused action loop that uses it."""
-
-import dataclasses
+"""The decode-step GEMM kernels (GELU; square sums for the norms in the attention kernel),
+and the fused action loop that uses them."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wam_jax import configs, decode_attention, inference, layers, row_gemm, serving
-from wam_jax.batch import example_batch, observation
-from test_residual_norm import _model
+from wam_jax import configs, decode_attention, layers, row_gemm
+from test_residual_norm import _model, velocity_in_both_layouts
 
 
 def _inputs(m, i, n, seed=0):
@@ -60,22 +58,11 @@ def test_fused_action_velocity_with_the_kernel_equals_unfused():
   composition (fp32; the tiny model's 64 rows x 64 -> 128 FFN fit the kernel's tiles, so
   the interpreted kernel, not the jnp fallback, runs), in both layouts."""
   model = _model("float32", "xla")
-  base = model.config
-  obs = observation(example_batch(base, 2, seed=1))
-  cache = inference.prefill(model, obs)
-  x = jax.random.normal(jax.random.key(0), cache["action_mask"].shape)
-  sigma = jnp.broadcast_to(jnp.linspace(0.1, 0.9, base.action_horizon), x.shape[:2])
-  h = jnp.zeros((2 * base.action_horizon, base.action_dim))
+  h = jnp.zeros((2 * model.config.action_horizon, model.config.action_dim))
   fc1 = model.blocks.action.ffn.fc1.kernel[...][0]
   assert row_gemm.supports(h, fc1, row_gemm.tile(fc1.shape[1], 32),
-                            row_gemm.tile(fc1.shape[0], 128)) is None
-  ref = model.action_velocity(cache, x, sigma)
-  model.config = dataclasses.replace(base, action_fused_residual=True, action_gelu_kernel=True)
-  served = serving.prepare(model)
-  for m, c in ((model, cache), (served, inference.prefill(served, obs))):
-    got = m.action_velocity(c, x, sigma)
-    err = float(jnp.abs(got - ref).max() / jnp.abs(ref).max())
-    assert err < 1e-5, err
+                           row_gemm.tile(fc1.shape[0], 128)) is None
+  velocity_in_both_layouts(model, 1e-5, action_fused_residual=True, action_gelu_kernel=True)
 
 
 def test_norm_gemm_leaves_each_tiles_square_sums_for_the_norm():
@@ -142,17 +129,7 @@ def test_fused_action_velocity_with_the_norm_kernel_equals_unfused():
                          a.cross_attn.norm_q.scale, a.self_attn.q.bias, a.self_attn.k.bias,
                          a.cross_attn.q.bias)):
     v[...] = v[...] + 0.3 * jax.random.normal(jax.random.key(20 + i), v[...].shape)
-  base = model.config
-  obs = observation(example_batch(base, 2, seed=1))
-  cache = inference.prefill(model, obs)
-  x = jax.random.normal(jax.random.key(0), cache["action_mask"].shape)
-  sigma = jnp.broadcast_to(jnp.linspace(0.1, 0.9, base.action_horizon), x.shape[:2])
-  ref = model.action_velocity(cache, x, sigma)
-  model.config = dataclasses.replace(base, action_fused_residual=True, action_norm_kernel=True)
-  served = serving.prepare(model)
-  h = jnp.zeros((2 * base.action_horizon, base.action_dim))
+  served = velocity_in_both_layouts(model, 1e-5, action_fused_residual=True,
+                                    action_norm_kernel=True)
+  h = jnp.zeros((2 * model.config.action_horizon, model.config.action_dim))
   assert row_gemm.norm_blocks(h, served.blocks[0].action.self_attn.qkv.kernel[...], 3)
-  for m, c in ((model, cache), (served, inference.prefill(served, obs))):
-    got = m.action_velocity(c, x, sigma)
-    err = float(jnp.abs(got - ref).max() / jnp.abs(ref).max())
-    assert err < 1e-5, err
