@@ -66,7 +66,7 @@ class RowNorm:
             [self.sums, self.scale])
 
 
-def _normed(x_LK, sums_PL, scale_K, tiles: int, width: int, eps: float):
+def _norm_tile(x_LK, sums_PL, scale_K, tiles: int, width: int, eps: float):
   """`layers.rms_norm` of a tile of a wider row, its rows' sums of squares given."""
   valid = (jnp.arange(sums_PL.shape[0]) < tiles)[:, None]
   mean_L = jnp.sum(jnp.where(valid, sums_PL, 0.0), axis=0) / width
@@ -157,7 +157,7 @@ def _kernel(*refs, num_sets, masked, rotary, q_norm, k_norm, scale, max_block, s
   l, d = q_ref.shape
   q_LK = q_ref[...]
   if q_norm:
-    q_LK = _normed(q_LK, qs_ref[...], qw_ref[...], *q_norm)
+    q_LK = _norm_tile(q_LK, qs_ref[...], qw_ref[...], *q_norm)
   if rotary:
     q_LK = _rotate(q_LK, cos_ref[...], sin_ref[...])
   carry = (jnp.zeros((l, d), jnp.float32), jnp.full((l,), _NEG, jnp.float32),
@@ -175,7 +175,7 @@ def _kernel(*refs, num_sets, masked, rotary, q_norm, k_norm, scale, max_block, s
       rows = pl.ds(i * block, block)
       k_SK = k_ref[rows, :]
       if k_norm and last:
-        k_SK = _normed(k_SK, ks_ref[:, rows], kw_ref[...], *k_norm)
+        k_SK = _norm_tile(k_SK, ks_ref[:, rows], kw_ref[...], *k_norm)
       if rotary and last:
         k_SK = _rotate(k_SK, cos_ref[rows, :], sin_ref[rows, :])
       logits_LS = jnp.einsum("lk,sk->ls", q_LK, k_SK, preferred_element_type=jnp.float32) * scale
