@@ -158,7 +158,7 @@ def tile(n: int, most: int) -> int:
   return decode_attention.key_block(n, most) or 16
 
 
-def _blocks(x_MI, kernel_IN, planes, block_n, block_k) -> dict:
+def _blocks(kernel_IN, planes, block_n, block_k) -> dict:
   i, n = kernel_IN.shape
   return dict(block_n=tile(n // planes, block_n), block_k=tile(i, block_k))
 
@@ -172,7 +172,7 @@ def gelu(x_MI, kernel_IN, bias_N, dtype, *, block_n: int = 32, block_k: int = 12
          **options) -> jax.Array:
   """`gelu_gemm`, or jnp where the shapes do not fit Triton's tiles. Blocks shrink to what
   divides the widths."""
-  blocks = _blocks(x_MI, kernel_IN, 1, block_n, block_k)
+  blocks = _blocks(kernel_IN, 1, block_n, block_k)
   if supports(x_MI, kernel_IN, **blocks):
     return gelu_reference(x_MI, kernel_IN, bias_N, dtype)
   return _dispatch(lambda interpret: gelu_gemm(x_MI, kernel_IN, bias_N, dtype,
@@ -183,7 +183,7 @@ def norm_blocks(x_MI, kernel_IN, planes: int, block_n: int = 32, block_k: int = 
                 ) -> dict | None:
   """`norm_gemm`'s blocks for these shapes, or None where they do not fit its tiles (the
   caller then keeps XLA's GEMM and norm)."""
-  blocks = _blocks(x_MI, kernel_IN, planes, block_n, block_k)
+  blocks = _blocks(kernel_IN, planes, block_n, block_k)
   return None if supports(x_MI, kernel_IN, planes=planes, **blocks) else blocks
 
 
