@@ -83,8 +83,8 @@ def test_norm_gemm_leaves_each_tiles_square_sums_for_the_norm():
     np.testing.assert_allclose(got.reshape(32, 64), layers.rms_norm(plane, scales[g], 1e-6),
                                rtol=1e-5, atol=1e-6)
   assert row_gemm.padded_tiles(3072, 32) == 128 and row_gemm.padded_tiles(64, 16) == 4
-  assert row_gemm.norm_blocks(x, w, 3) == {"block_n": 32, "block_k": 128}
-  assert row_gemm.norm_blocks(x[:24], w, 3) is None
+  assert row_gemm.fitting_blocks(x, w, 3) == {"block_n": 32, "block_k": 128}
+  assert row_gemm.fitting_blocks(x[:24], w, 3) is None
   assert "3 planes" in row_gemm.supports(x, w[:, :96], 64, 128, planes=3)
 
 
@@ -132,4 +132,4 @@ def test_fused_action_velocity_with_the_norm_kernel_equals_unfused():
   served = velocity_in_both_layouts(model, 1e-5, action_fused_residual=True,
                                     action_norm_kernel=True)
   h = jnp.zeros((2 * model.config.action_horizon, model.config.action_dim))
-  assert row_gemm.norm_blocks(h, served.blocks[0].action.self_attn.qkv.kernel[...], 3)
+  assert row_gemm.fitting_blocks(h, served.blocks[0].action.self_attn.qkv.kernel[...], 3)

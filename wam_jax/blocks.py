@@ -270,7 +270,7 @@ def _norm_gemm(lin, norm, h_BLD, planes: int, cfg: ModelConfig):
   shapes do not fit the kernel's tiles."""
   b, l, d = h_BLD.shape
   x, w = h_BLD.reshape(b * l, d), lin.kernel[...]
-  blocks = row_gemm.norm_blocks(x, w, planes)
+  blocks = row_gemm.fitting_blocks(x, w, planes)
   if blocks is None:
     return None
   y, sums = row_gemm.norm(x, w, None if lin.bias is None else lin.bias[...], cfg.dtype, planes,

@@ -110,10 +110,9 @@ def supports(q_BLHK, *k_BSHK, k_splits: int = 1, rope: bool = False,
   pow2 = lambda n: n >= 16 and n & (n - 1) == 0
   if not (pow2(l) and pow2(d)):
     return f"queries {l} and head dim {d} must be powers of two >= 16 (Triton tiles)"
-  if rope and (len(k_BSHK) < 2 or _shape(k_BSHK[-1])[1] != l):
-    return "rotary keys must be a last key set of one key per query"
-  if own_norm and (len(k_BSHK) < 2 or _shape(k_BSHK[-1])[1] != l):
-    return "normed own keys must be a last key set of one key per query"
+  if (rope or own_norm) and (len(k_BSHK) < 2 or _shape(k_BSHK[-1])[1] != l):
+    what = "rotary" if rope else "normed own"
+    return f"{what} keys must be a last key set of one key per query"
   for i, k in enumerate(map(_shape, k_BSHK)):
     splits = k_splits if i == 0 else 1  # later sets go whole to the last split
     if k[2] != h:

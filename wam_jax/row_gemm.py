@@ -43,10 +43,7 @@ def gelu_reference(x_MI, kernel_IN, bias_N, dtype) -> jax.Array:
 def padded_tiles(width: int, block_n: int) -> int:
   """Axis 1 of `norm_gemm`'s sums: a plane's tiles, rounded up to a power of two (Triton
   loads power-of-two blocks; the attention kernel masks the rest)."""
-  p = 1
-  while p < width // block_n:
-    p *= 2
-  return p
+  return 1 << max(width // block_n - 1, 0).bit_length()
 
 
 def norm_reference(x_MI, kernel_IN, bias_N, dtype, planes: int, block_n: int = 32):
@@ -158,9 +155,13 @@ def tile(n: int, most: int) -> int:
   return decode_attention.key_block(n, most) or 16
 
 
-def _blocks(kernel_IN, planes, block_n, block_k) -> dict:
+def fitting_blocks(x_MI, kernel_IN, planes: int = 1, block_n: int = 32, block_k: int = 128
+                   ) -> dict | None:
+  """The kernels' blocks for these shapes, shrunk to what divides the widths, or None where
+  they do not fit the tiles (the caller then keeps XLA's GEMM and epilogue)."""
   i, n = kernel_IN.shape
-  return dict(block_n=tile(n // planes, block_n), block_k=tile(i, block_k))
+  blocks = dict(block_n=tile(n // planes, block_n), block_k=tile(i, block_k))
+  return None if supports(x_MI, kernel_IN, planes=planes, **blocks) else blocks
 
 
 def _dispatch(run):
@@ -172,22 +173,14 @@ def gelu(x_MI, kernel_IN, bias_N, dtype, *, block_n: int = 32, block_k: int = 12
          **options) -> jax.Array:
   """`gelu_gemm`, or jnp where the shapes do not fit Triton's tiles. Blocks shrink to what
   divides the widths."""
-  blocks = _blocks(kernel_IN, 1, block_n, block_k)
-  if supports(x_MI, kernel_IN, **blocks):
+  blocks = fitting_blocks(x_MI, kernel_IN, 1, block_n, block_k)
+  if blocks is None:
     return gelu_reference(x_MI, kernel_IN, bias_N, dtype)
   return _dispatch(lambda interpret: gelu_gemm(x_MI, kernel_IN, bias_N, dtype,
                                                interpret=interpret, **blocks, **options))
 
 
-def norm_blocks(x_MI, kernel_IN, planes: int, block_n: int = 32, block_k: int = 128
-                ) -> dict | None:
-  """`norm_gemm`'s blocks for these shapes, or None where they do not fit its tiles (the
-  caller then keeps XLA's GEMM and norm)."""
-  blocks = _blocks(kernel_IN, planes, block_n, block_k)
-  return None if supports(x_MI, kernel_IN, planes=planes, **blocks) else blocks
-
-
 def norm(x_MI, kernel_IN, bias_N, dtype, planes: int, blocks: dict, **options):
-  """`norm_gemm` with `norm_blocks`' blocks."""
+  """`norm_gemm` with `fitting_blocks`' blocks."""
   return _dispatch(lambda interpret: norm_gemm(x_MI, kernel_IN, bias_N, dtype, planes,
                                                interpret=interpret, **blocks, **options))
