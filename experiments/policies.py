@@ -14,7 +14,6 @@ episode's actions do not depend on what else is in the batch.
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import jax
@@ -89,6 +88,7 @@ class ModelPolicy:
       raise ValueError(f"prefix_len {prefix_len} must be in [0, {self.horizon})")
     self.recent_offset = WindowConfig().recent_offset
     self.action_mask = np.broadcast_to(self.emb.action_mask, (self.horizon, cfg.canonical_dim))
+    self.flow_steps = flow_steps
     self.planner = inference.Planner(model, num_steps=flow_steps)  # serving layout, one call
     base = jax.random.key(seed)
     # One noise key per episode and plan (a row's noise does not depend on its batch).
@@ -106,12 +106,15 @@ class ModelPolicy:
 
   # ---- policy protocol -------------------------------------------------------------------
   def reset(self, envs, specs):
-    self._specs = list(specs)
-    instructions = [env.instruction for env in envs]
-    self._instructions = instructions
-    self._t5 = self.text(instructions)
+    self.start([env.instruction for env in envs], [s.seed for s in specs])
+
+  def start(self, instructions: list[str], seeds: list[int]):
+    """New episodes: their instructions, and the seeds their noise keys derive from."""
+    self._seeds = list(seeds)
+    self._instructions = list(instructions)
+    self._t5 = self.text(self._instructions)
     self._text_kv = self.planner.instruction(self._t5)  # once per episode
-    self._latents = [{} for _ in specs]      # env step -> latent, per episode
+    self._latents = [{} for _ in seeds]      # env step -> latent, per episode
     self._last, self._plans, self._t = None, 0, 0
 
   def _observation(self, obs) -> dict[str, np.ndarray]:
@@ -143,7 +146,7 @@ class ModelPolicy:
     if self.prefix_len and self._last is not None:
       d = min(self.prefix_len, h - executed)
       prefix[:, :d] = self._last[:, executed:executed + d]
-    ids = np.array([s.seed * 100_003 + self._plans for s in self._specs], np.uint32)
+    ids = np.array([s * 100_003 + self._plans for s in self._seeds], np.uint32)
     chunk = np.asarray(self.planner.plan(batch, self._keys(ids), self._text_kv,
                                          jnp.asarray(prefix), d))
     self._last, self._plans = chunk, self._plans + 1

@@ -2,7 +2,9 @@
 
 from pathlib import Path
 
-from input_pipeline import convert, embodiments, lerobot, lerobot_write, synthetic
+import numpy as np
+
+from input_pipeline import convert, embodiments, lerobot, lerobot_write, normalization, synthetic
 
 
 def lerobot_dataset(root: Path, name: str, version: str, num: int = 4, seed: int = 0,
@@ -19,3 +21,13 @@ def shard(root: Path, name: str, version: str = "v3.0", num: int = 4, seed: int 
   convert.convert(lerobot.LeRobotReader(src), embodiments.get(name), out, height=64, width=96,
                   progress=False)
   return out
+
+
+def sawyer_stats(seed: int = 0) -> normalization.EmbodimentStats:
+  """Statistics of random Sawyer states and actions, for a policy of an untrained model."""
+  emb = embodiments.get("metaworld_sawyer")
+  rng = np.random.default_rng(seed)
+  s = emb.canonical_state(rng.uniform(-0.3, 0.3, (50, 4)).astype(np.float32))
+  a, _ = emb.canonical_action(rng.uniform(-1, 1, (50, 4)).astype(np.float32), s)
+  return normalization.EmbodimentStats(normalization.compute(s, emb.state_mask),
+                                       normalization.compute(a, emb.action_mask))

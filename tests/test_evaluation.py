@@ -6,14 +6,14 @@ import math
 
 import numpy as np
 import pytest
-import jax
 from flax import nnx
 
 from envs import closed_loop, metaworld_suite as suite
 from envs.perturb import AXES, Perturbation
 from experiments import evaluate, open_loop, report
 from experiments.policies import ModelPolicy
-from input_pipeline import canonical, embodiments, normalization
+from input_pipeline import canonical, embodiments
+from tests import data_util
 from wam_jax import configs
 from wam_jax.model import WorldActionModel
 
@@ -102,14 +102,7 @@ def test_open_loop_errors_per_group_and_step():
 @pytest.fixture(scope="module")
 def tiny_policy_parts():
   cfg = configs.get("tiny", attention_impl="xla")
-  model = WorldActionModel(cfg, rngs=nnx.Rngs(0))
-  emb = embodiments.get(suite.EMBODIMENT)
-  rng = np.random.default_rng(0)
-  s = emb.canonical_state(rng.uniform(-0.3, 0.3, (50, 4)).astype(np.float32))
-  a, _ = emb.canonical_action(rng.uniform(-1, 1, (50, 4)).astype(np.float32), s)
-  stats = normalization.EmbodimentStats(normalization.compute(s, emb.state_mask),
-                                        normalization.compute(a, emb.action_mask))
-  return model, stats
+  return WorldActionModel(cfg, rngs=nnx.Rngs(0)), data_util.sawyer_stats()
 
 
 def _policy(parts, **kw):

@@ -1,0 +1,231 @@
+"""A trained checkpoint as a policy server: robots send observations over a WebSocket and get
+native action chunks back.
+
+    python -m experiments.serve --workdir runs/demo --embodiment metaworld_sawyer --port 8000
+
+prints `serving <embodiment> on ws://HOST:PORT` once the model is compiled (a warm-up plan
+runs first, so no robot waits on XLA). Each connection is one robot's episode stream: the
+policy (`experiments.policies.ModelPolicy`, the closed-loop evaluation's) is shared, its
+compiled planner and encoders too, and every connection keeps its own latent history,
+instruction cache and RTC prefix. Connections are served in threads; each plan is one
+device call.
+
+Protocol (`wire.PROTOCOL`; frames are msgpack maps, arrays as openpi's `msgpack_numpy`, so an
+openpi `WebsocketClientPolicy` can talk to it; `experiments.remote_policy` is the client):
+- on connect the server sends its metadata (embodiment, view and state keys, horizon, ...);
+- a request holds the embodiment's LeRobot keys: each `observation.images.*` view as uint8
+  [H, W, 3] (any size: it is letterboxed onto the training canvas) and its state keys as
+  float vectors; `task` (the instruction) and optionally `seed` when an episode starts (the
+  first request of a connection, or one with `reset: true`); after that `executed`, how many
+  actions of the last chunk ran since it came;
+- the reply: `actions` float32 [horizon, action_dim] in the robot's native action space,
+  `episode_step` (the step the chunk starts at), `plan` (its index in the episode) and
+  `server_timing` (`infer_ms`);
+- a request the server cannot plan from gets a text frame naming the field, and the
+  connection stays open; an internal error gets its traceback and closes the connection
+  (code 1011).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import logging
+import time
+import traceback
+
+import numpy as np
+import tyro
+
+from experiments import wire
+from experiments.policies import ModelPolicy, load_checkpoint
+from input_pipeline import embodiments, normalization
+
+log = logging.getLogger("wam_jax.serve")
+
+
+class RequestError(ValueError):
+  """A request the server cannot plan from; the message names the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+  workdir: str = "runs/demo"        # a training workdir: its latest checkpoint (or --step)
+  embodiment: str | None = None     # the robot; default: the checkpoint's only one
+  step: int | None = None
+  host: str = "127.0.0.1"
+  port: int = 8000                  # 0: a free port (printed)
+  flow_steps: int = 10
+  prefix_len: int = 0               # RTC: actions of the last chunk kept as the next prefix
+  seed: int = 0
+
+
+class Session:
+  """One connection's episode on the shared policy: a shallow copy, so the compiled planner
+  and the encoders are shared and the episode state (`ModelPolicy.start`) is its own."""
+
+  def __init__(self, policy: ModelPolicy):
+    self.policy = copy.copy(policy)
+    self.emb = policy.emb
+    self.started = False
+    self.step, self.plans = 0, 0
+
+  def observation(self, request: dict) -> dict:
+    """The request's views and native state as a `ModelPolicy` observation."""
+    emb = self.emb
+    known = set(emb.views) | set(emb.state_keys) | {"task", "seed", "reset", "executed"}
+    unknown = sorted(set(request) - known)
+    if unknown:
+      raise RequestError(f"unknown keys {unknown}; {emb.name} takes {sorted(known)}")
+    views = {}
+    for key in emb.views:
+      img = request.get(key)
+      if img is None:
+        raise RequestError(f"{key}: missing ({emb.name} needs views {list(emb.views)})")
+      if not (isinstance(img, np.ndarray) and img.dtype == np.uint8 and img.ndim == 3
+              and img.shape[-1] == 3 and min(img.shape[:2]) > 0):
+        raise RequestError(f"{key}: expected a uint8 [H, W, 3] image, got {_describe(img)}")
+      views[key] = img
+    parts = []
+    for key in emb.state_keys:
+      x = request.get(key)
+      if x is None:
+        raise RequestError(f"{key}: missing ({emb.name} reads state from {list(emb.state_keys)})")
+      x = np.asarray(x)
+      if x.ndim != 1 or x.dtype.kind not in "fiu":
+        raise RequestError(f"{key}: expected a numeric vector, got {_describe(x)}")
+      parts.append(x.astype(np.float32))
+    state = np.concatenate(parts)
+    if state.shape != (emb.state_dim,):
+      raise RequestError(f"{'+'.join(emb.state_keys)}: {state.shape[0]} values, "
+                         f"{emb.name} has {emb.state_dim}")
+    name = "+".join(emb.state_keys)
+    if not np.isfinite(state).all():
+      raise RequestError(f"{name}: not finite: {state.tolist()}")
+    try:
+      emb.canonical_state(state[None])
+    except ValueError as err:  # e.g. a zero-norm quaternion
+      raise RequestError(f"{name}: {err}") from err
+    return {"views": views, "state": state}
+
+  def handle(self, request) -> dict:
+    if not isinstance(request, dict):
+      raise RequestError(f"a request is a msgpack map, got {type(request).__name__}")
+    obs = self.observation(request)
+    reset = request.get("reset", False)
+    if not isinstance(reset, bool):
+      raise RequestError(f"reset: expected true or false, got {reset!r}")
+    if reset or not self.started:
+      task, seed = request.get("task"), request.get("seed", 0)
+      if not isinstance(task, str) or not task.strip():
+        raise RequestError("task: an episode starts with its instruction (a non-empty string)")
+      if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise RequestError(f"seed: expected an integer >= 0, got {seed!r}")
+      self.policy.start([task], [int(seed)])
+      self.started, self.step, self.plans, executed = True, 0, 0, 0
+    else:
+      executed = request.get("executed")
+      h = self.policy.horizon
+      if (not isinstance(executed, (int, np.integer)) or isinstance(executed, bool)
+          or not 0 <= executed <= h):
+        raise RequestError(f"executed: how many actions of the last chunk ran since it came, "
+                           f"an integer in [0, {h}], got {executed!r}")
+      executed = int(executed)
+      self.step += executed
+    t0 = time.perf_counter()
+    chunk = self.policy.plan([obs], np.ones(1, bool), executed)[0]
+    infer_ms = (time.perf_counter() - t0) * 1e3
+    self.plans += 1
+    return {"actions": np.asarray(chunk, np.float32), "episode_step": self.step,
+            "plan": self.plans - 1, "server_timing": {"infer_ms": infer_ms}}
+
+
+def _describe(x) -> str:
+  if isinstance(x, np.ndarray):
+    return f"{x.dtype} array of shape {list(x.shape)}"
+  return type(x).__name__
+
+
+def metadata(policy: ModelPolicy, step: int | None, workdir: str) -> dict:
+  emb = policy.emb
+  return {"protocol": wire.PROTOCOL, "embodiment": emb.name, "views": list(emb.views),
+          "state_keys": list(emb.state_keys), "state_dim": emb.state_dim,
+          "action_dim": emb.action_dim, "horizon": policy.horizon,
+          "prefix_len": policy.prefix_len, "flow_steps": policy.flow_steps,
+          "checkpoint": workdir, "checkpoint_step": step}
+
+
+def warm_up(policy: ModelPolicy) -> float:
+  """One plan on a blank observation (compiles the planner; the state is ones, valid for
+  every registered embodiment where zeros are not: a zero quaternion); seconds it took."""
+  emb, t0 = policy.emb, time.perf_counter()
+  blank = {k: np.zeros((policy.cfg.canvas_height, policy.cfg.canvas_width, 3), np.uint8)
+           for k in emb.views}
+  parts = np.array_split(np.ones(emb.state_dim, np.float32), len(emb.state_keys))
+  Session(policy).handle(blank | dict(zip(emb.state_keys, parts)) | {"task": "warm up"})
+  return time.perf_counter() - t0
+
+
+def build_policy(a: Args) -> tuple[ModelPolicy, dict]:
+  model, meta = load_checkpoint(a.workdir, a.step)
+  trained = sorted(meta["stats"])
+  name = a.embodiment
+  if name is None:
+    if len(trained) != 1:
+      raise ValueError(f"checkpoint {a.workdir} has statistics for {trained}: pass --embodiment")
+    name = trained[0]
+  if name not in meta["stats"]:
+    raise KeyError(f"checkpoint {a.workdir} (step {meta['step']}) has statistics for "
+                   f"{trained}, not {name!r}: it was not trained on it")
+  emb = embodiments.get(name)
+  if emb.derived:
+    raise ValueError(f"embodiment {name} has no native actions (its actions derive from the "
+                     "next state): it cannot be served as a policy")
+  policy = ModelPolicy(model, normalization.EmbodimentStats.from_json(meta["stats"][name]),
+                       name, {k: k for k in emb.views}, flow_steps=a.flow_steps,
+                       prefix_len=a.prefix_len, seed=a.seed)
+  return policy, metadata(policy, meta["step"], a.workdir)
+
+
+def make_server(policy: ModelPolicy, meta: dict, host: str, port: int):
+  """A `websockets` sync server (its `serve_forever` blocks; `shutdown` from another thread
+  stops it) for `policy`, already warmed up."""
+  from websockets.sync.server import serve
+
+  def handler(ws):
+    session = Session(policy)
+    ws.send(wire.pack(meta))
+    for message in ws:
+      try:
+        if isinstance(message, str):
+          raise RequestError("requests are binary msgpack frames, not text")
+        try:
+          request = wire.unpack(message)
+        except Exception as err:
+          raise RequestError(f"not a msgpack message: {err}") from err
+        ws.send(wire.pack(session.handle(request)))
+      except RequestError as err:
+        ws.send(f"bad request: {err}")
+      except Exception:
+        log.exception("plan failed")
+        ws.send(traceback.format_exc())
+        ws.close(1011, "internal error")
+        return
+
+  return serve(handler, host, port, compression=None, max_size=None)
+
+
+def main(a: Args) -> None:
+  policy, meta = build_policy(a)
+  meta["warmup_s"] = round(warm_up(policy), 3)
+  with make_server(policy, meta, a.host, a.port) as server:
+    host, port = server.socket.getsockname()[:2]
+    print(f"serving {meta['embodiment']} on ws://{host}:{port} "
+          f"(checkpoint step {meta['checkpoint_step']}, warm-up {meta['warmup_s']} s)",
+          flush=True)
+    server.serve_forever()
+
+
+if __name__ == "__main__":
+  logging.basicConfig(level=logging.INFO)
+  main(tyro.cli(Args))
