@@ -9,7 +9,9 @@ import jax
 
 
 def emit(result: dict, out: str | None) -> dict:
-  result = dict(result, device=jax.devices()[0].device_kind, jax=jax.__version__)
+  if "device" not in result:  # a bench timing another process's device names it itself
+    result = dict(result, device=jax.devices()[0].device_kind)
+  result = dict(result, jax=jax.__version__)
   if os.environ.get("XLA_FLAGS"):  # process-wide flags (allocator, update mode) change timings
     result["xla_flags"] = os.environ["XLA_FLAGS"]
   line = json.dumps(result)

@@ -23,7 +23,8 @@ openpi `WebsocketClientPolicy` can talk to it; `experiments.remote_policy` is th
   `server_timing` (`infer_ms`);
 - a request the server cannot plan from gets a text frame naming the field, and the
   connection stays open; an internal error gets its traceback and closes the connection
-  (code 1011).
+  (code 1011);
+- a plain HTTP `GET /healthz` answers 200 (for a container's liveness probe).
 """
 
 from __future__ import annotations
@@ -192,8 +193,14 @@ def make_server(policy: ModelPolicy, meta: dict, host: str, port: int):
   stops it) for `policy`, already warmed up."""
   from websockets.sync.server import serve
 
+  def health(connection, request):  # plain HTTP GET /healthz: 200 once serving (probes)
+    if request.path == "/healthz":
+      return connection.respond(200, "OK\n")
+    return None
+
   def handler(ws):
     session = Session(policy)
+    log.info("connection from %s", ws.remote_address)
     ws.send(wire.pack(meta))
     for message in ws:
       try:
@@ -212,7 +219,7 @@ def make_server(policy: ModelPolicy, meta: dict, host: str, port: int):
         ws.close(1011, "internal error")
         return
 
-  return serve(handler, host, port, compression=None, max_size=None)
+  return serve(handler, host, port, compression=None, max_size=None, process_request=health)
 
 
 def main(a: Args) -> None:

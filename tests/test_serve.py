@@ -8,6 +8,7 @@ import re
 import subprocess
 import sys
 import threading
+import urllib.request
 from pathlib import Path
 
 import msgpack
@@ -121,6 +122,12 @@ def test_served_rollout_equals_the_in_process_one(workdir, server):
         [(round(t["infer_ms"], 1), round(t["round_trip_ms"], 1)) for t in remote.timings])
 
 
+def test_health_probe_answers_plain_http(server):
+  host_port = server.removeprefix("ws://")
+  with urllib.request.urlopen(f"http://{host_port}/healthz", timeout=30) as r:
+    assert (r.status, r.read()) == (200, b"OK\n")
+
+
 def test_bad_requests_name_their_field_and_keep_the_connection(server):
   good = _request(task="reach the goal")
   with PolicyClient(server) as c:
@@ -197,3 +204,12 @@ def test_build_policy_picks_and_checks_the_embodiment(workdir):
     serve.build_policy(serve.Args(workdir=workdir, embodiment="aloha_sim"))
   with pytest.raises(FileNotFoundError, match="no checkpoint"):
     serve.build_policy(serve.Args(workdir=str(Path(workdir) / "nothing")))
+
+
+def test_round_trip_bench_separates_transport_from_the_plan():
+  from experiments import bench_serve
+  r = bench_serve.main(bench_serve.Args(height=48, width=64, calls=4, warmup=1, flow_steps=2))
+  assert r["device"] == "cpu" and r["views"] == 2 and r["calls"] == 4
+  assert 2 * 48 * 64 * 3 < r["request_bytes"] < 2 * 48 * 64 * 3 + 1000
+  assert 0 < r["infer_ms_p50"] < r["round_trip_ms_p50"]
+  assert 0 < r["transport_ms_p50"] <= r["transport_ms_p99"]

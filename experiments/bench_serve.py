@@ -1,0 +1,108 @@
+"""Policy-server round trip on this machine: what the WebSocket, msgpack and the policy's host
+work add to the model's plan.
+
+    python -m experiments.bench_serve --height 480 --width 640      # untrained tiny model
+    python -m experiments.bench_serve --workdir runs/demo --calls 100  # a checkpoint
+
+Serves the policy from a child process (`experiments.serve`, a free port) and times
+`--calls` requests of one episode from a client (`experiments.remote_policy`), every view an
+image of the given size. Reports the client's round trip (p50/p99), the server's `infer_ms`
+(the policy's plan: canvas, encoders, the device call, native actions), the difference
+(msgpack and the socket, both ways) and the request's size. Without `--workdir`: the `tiny`
+model untrained, with unit Sawyer statistics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+
+import jax
+import numpy as np
+import tyro
+from flax import nnx
+
+from experiments import benchlog, serve, wire
+from experiments.policies import ModelPolicy
+from experiments.remote_policy import PolicyClient
+from input_pipeline import canonical, embodiments, normalization
+from wam_jax import configs
+from wam_jax.model import WorldActionModel
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+  workdir: str | None = None        # a training workdir; None: the tiny model, untrained
+  embodiment: str = "metaworld_sawyer"
+  height: int = 480
+  width: int = 640
+  calls: int = 50
+  warmup: int = 3
+  flow_steps: int = 10
+  out: str | None = None
+
+
+def _unit_stats(emb: embodiments.Embodiment) -> normalization.EmbodimentStats:
+  one = lambda mask: normalization.Stats(
+      mask=mask, mean=np.zeros(canonical.DIM, np.float32), std=np.ones(canonical.DIM, np.float32),
+      q01=-np.ones(canonical.DIM, np.float32), q99=np.ones(canonical.DIM, np.float32),
+      min=-np.ones(canonical.DIM, np.float32), max=np.ones(canonical.DIM, np.float32), count=1)
+  return normalization.EmbodimentStats(one(emb.state_mask), one(emb.action_mask))
+
+
+def _policy(a: Args) -> tuple[ModelPolicy, dict]:
+  if a.workdir:
+    return serve.build_policy(serve.Args(workdir=a.workdir, embodiment=a.embodiment,
+                                         flow_steps=a.flow_steps))
+  emb = embodiments.get(a.embodiment)
+  model = WorldActionModel(configs.get("tiny"), rngs=nnx.Rngs(0))
+  policy = ModelPolicy(model, _unit_stats(emb), emb.name, {k: k for k in emb.views},
+                       flow_steps=a.flow_steps)
+  return policy, serve.metadata(policy, None, "untrained tiny")
+
+
+def _serve(a: Args, ports) -> None:
+  """The server process: the policy, warmed up, on a free port (sent back through `ports`)."""
+  policy, meta = _policy(a)
+  serve.warm_up(policy)
+  with serve.make_server(policy, meta, "127.0.0.1", 0) as server:
+    ports.put((server.socket.getsockname()[1], meta["checkpoint"], jax.devices()[0].device_kind))
+    server.serve_forever()
+
+
+def main(a: Args) -> dict:
+  # The server in a process of its own, as on a robot's network: no GIL shared with the
+  # client, and the only one here to start a jax backend (the device is its).
+  ctx = multiprocessing.get_context("spawn")
+  ports = ctx.Queue()
+  proc = ctx.Process(target=_serve, args=(a, ports), daemon=True)
+  proc.start()
+  port, checkpoint, device = ports.get(timeout=600)
+  emb = embodiments.get(a.embodiment)
+  rng = np.random.default_rng(0)
+  request = lambda: ({k: rng.integers(0, 256, (a.height, a.width, 3), np.uint8) for k in emb.views}
+                     | {emb.state_keys[0]: (1 + 0.1 * rng.standard_normal(emb.state_dim)).astype(
+                         np.float32)} | {k: np.zeros(0, np.float32) for k in emb.state_keys[1:]})
+  rows = []
+  with PolicyClient(f"ws://127.0.0.1:{port}") as client:
+    client.infer(request() | {"task": "benchmark the round trip"})
+    for i in range(a.warmup + a.calls):
+      reply = client.infer(request() | {"executed": 8})
+      if i >= a.warmup:
+        rows.append((reply["client_timing"]["round_trip_ms"], reply["server_timing"]["infer_ms"]))
+  proc.terminate()
+  proc.join(timeout=30)
+  trip, infer = np.array(rows).T
+  pct = lambda x, q: round(float(np.percentile(x, q)), 3)
+  return benchlog.emit({
+      "bench": "serve", "device": device, "checkpoint": checkpoint, "embodiment": emb.name,
+      "views": len(emb.views), "image": [a.height, a.width], "calls": a.calls,
+      "flow_steps": a.flow_steps, "request_bytes": len(wire.pack(request())),
+      "round_trip_ms_p50": pct(trip, 50), "round_trip_ms_p99": pct(trip, 99),
+      "infer_ms_p50": pct(infer, 50), "infer_ms_p99": pct(infer, 99),
+      "transport_ms_p50": pct(trip - infer, 50), "transport_ms_p99": pct(trip - infer, 99)},
+      a.out)
+
+
+if __name__ == "__main__":
+  main(tyro.cli(Args))
