@@ -17,10 +17,10 @@ openpi `WebsocketClientPolicy` can talk to it; `experiments.remote_policy` is th
   [H, W, 3] (any size: it is letterboxed onto the training canvas) and its state keys as
   float vectors; `task` (the instruction) and optionally `seed` when an episode starts (the
   first request of a connection, or one with `reset: true`); after that `executed`, how many
-  actions of the last chunk ran since it came;
+  actions of the last chunk ran since it came (a repeated `task` must be the episode's);
 - the reply: `actions` float32 [horizon, action_dim] in the robot's native action space,
   `episode_step` (the step the chunk starts at), `plan` (its index in the episode) and
-  `server_timing` (`infer_ms`);
+  `server_timing` (`infer_ms`: the episode's start, if any, and the plan);
 - a request the server cannot plan from gets a text frame naming the field, and the
   connection stays open; an internal error gets its traceback and closes the connection
   (code 1011);
@@ -68,7 +68,7 @@ class Session:
   def __init__(self, policy: ModelPolicy):
     self.policy = copy.copy(policy)
     self.emb = policy.emb
-    self.started = False
+    self.started, self.task = False, None
     self.step, self.plans = 0, 0
 
   def observation(self, request: dict) -> dict:
@@ -96,11 +96,9 @@ class Session:
       if x.ndim != 1 or x.dtype.kind not in "fiu":
         raise RequestError(f"{key}: expected a numeric vector, got {_describe(x)}")
       parts.append(x.astype(np.float32))
-    state = np.concatenate(parts)
+    state, name = np.concatenate(parts), "+".join(emb.state_keys)
     if state.shape != (emb.state_dim,):
-      raise RequestError(f"{'+'.join(emb.state_keys)}: {state.shape[0]} values, "
-                         f"{emb.name} has {emb.state_dim}")
-    name = "+".join(emb.state_keys)
+      raise RequestError(f"{name}: {state.shape[0]} values, {emb.name} has {emb.state_dim}")
     if not np.isfinite(state).all():
       raise RequestError(f"{name}: not finite: {state.tolist()}")
     try:
@@ -116,29 +114,35 @@ class Session:
     reset = request.get("reset", False)
     if not isinstance(reset, bool):
       raise RequestError(f"reset: expected true or false, got {reset!r}")
+    task = request.get("task")
+    t0 = time.perf_counter()
     if reset or not self.started:
-      task, seed = request.get("task"), request.get("seed", 0)
+      seed = request.get("seed", 0)
       if not isinstance(task, str) or not task.strip():
         raise RequestError("task: an episode starts with its instruction (a non-empty string)")
-      if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+      if not _is_int(seed) or seed < 0:
         raise RequestError(f"seed: expected an integer >= 0, got {seed!r}")
       self.policy.start([task], [int(seed)])
-      self.started, self.step, self.plans, executed = True, 0, 0, 0
+      self.task, self.started, self.step, self.plans, executed = task, True, 0, 0, 0
     else:
-      executed = request.get("executed")
-      h = self.policy.horizon
-      if (not isinstance(executed, (int, np.integer)) or isinstance(executed, bool)
-          or not 0 <= executed <= h):
+      if task is not None and task != self.task:
+        raise RequestError(f"task: {task!r} is not this episode's {self.task!r}; a new "
+                           "instruction starts a new episode (reset: true)")
+      executed, h = request.get("executed"), self.policy.horizon
+      if not _is_int(executed) or not 0 <= executed <= h:
         raise RequestError(f"executed: how many actions of the last chunk ran since it came, "
                            f"an integer in [0, {h}], got {executed!r}")
       executed = int(executed)
       self.step += executed
-    t0 = time.perf_counter()
     chunk = self.policy.plan([obs], np.ones(1, bool), executed)[0]
     infer_ms = (time.perf_counter() - t0) * 1e3
     self.plans += 1
     return {"actions": np.asarray(chunk, np.float32), "episode_step": self.step,
             "plan": self.plans - 1, "server_timing": {"infer_ms": infer_ms}}
+
+
+def _is_int(x) -> bool:
+  return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
 
 
 def _describe(x) -> str:
@@ -199,25 +203,32 @@ def make_server(policy: ModelPolicy, meta: dict, host: str, port: int):
     return None
 
   def handler(ws):
-    session = Session(policy)
-    log.info("connection from %s", ws.remote_address)
+    from websockets.exceptions import ConnectionClosed
+    session, peer = Session(policy), ws.remote_address
+    log.info("connection from %s", peer)
     ws.send(wire.pack(meta))
-    for message in ws:
-      try:
-        if isinstance(message, str):
-          raise RequestError("requests are binary msgpack frames, not text")
+    try:
+      for message in ws:
         try:
-          request = wire.unpack(message)
-        except Exception as err:
-          raise RequestError(f"not a msgpack message: {err}") from err
-        ws.send(wire.pack(session.handle(request)))
-      except RequestError as err:
-        ws.send(f"bad request: {err}")
-      except Exception:
-        log.exception("plan failed")
-        ws.send(traceback.format_exc())
-        ws.close(1011, "internal error")
-        return
+          if isinstance(message, str):
+            raise RequestError("requests are binary msgpack frames, not text")
+          try:
+            request = wire.unpack(message)
+          except Exception as err:
+            raise RequestError(f"not a msgpack message: {err}") from err
+          ws.send(wire.pack(session.handle(request)))
+        except RequestError as err:
+          log.info("bad request from %s: %s", peer, err)
+          ws.send(f"bad request: {err}")
+    except ConnectionClosed as err:  # a robot that went away without a close frame
+      log.info("connection from %s lost after %d plans: %s", peer, session.plans, err)
+      return
+    except Exception:
+      log.exception("plan failed for %s", peer)
+      ws.send(traceback.format_exc())
+      ws.close(1011, "internal error")
+      return
+    log.info("connection from %s closed after %d plans", peer, session.plans)
 
   return serve(handler, host, port, compression=None, max_size=None, process_request=health)
 
@@ -234,5 +245,5 @@ def main(a: Args) -> None:
 
 
 if __name__ == "__main__":
-  logging.basicConfig(level=logging.INFO)
+  logging.basicConfig(level=logging.INFO, force=True)  # absl may have set up the root first
   main(tyro.cli(Args))

@@ -153,7 +153,9 @@ def test_bad_requests_name_their_field_and_keep_the_connection(server):
       c.infer(_request())
     with pytest.raises(ServerError, match="executed"):
       c.infer(_request(executed=c.metadata["horizon"] + 1))
-    second = c.infer(_request(executed=4))
+    with pytest.raises(ServerError, match="a new instruction starts a new episode"):
+      c.infer(_request(executed=4, task="something else"))
+    second = c.infer(_request(executed=4, task="reach the goal"))
     assert (second["plan"], second["episode_step"]) == (1, 4)
 
 
