@@ -193,8 +193,8 @@ def build_policy(a: Args) -> tuple[ModelPolicy, dict]:
 
 
 def make_server(policy: ModelPolicy, meta: dict, host: str, port: int):
-  """A `websockets` sync server (its `serve_forever` blocks; `shutdown` from another thread
-  stops it) for `policy`, already warmed up."""
+  """A `websockets` sync server for `policy` (compile it first: `warm_up`); its
+  `serve_forever` blocks, `shutdown` from another thread stops it."""
   from websockets.sync.server import serve
 
   def health(connection, request):  # plain HTTP GET /healthz: 200 once serving (probes)

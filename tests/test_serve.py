@@ -99,8 +99,8 @@ def _request(seed: int = 0, **extra) -> dict:
   env = suite.SawyerTask("reach-v3", size=(48, 64))
   obs = env.reset(seed)
   env.close()
-  keys = suite.VIEW_KEYS
-  return {keys[v]: img for v, img in obs["views"].items()} | {"observation.state": obs["state"]} | extra
+  views = {suite.VIEW_KEYS[v]: img for v, img in obs["views"].items()}
+  return views | {"observation.state": obs["state"]} | extra
 
 
 def test_served_rollout_equals_the_in_process_one(workdir, server):
