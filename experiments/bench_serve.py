@@ -80,9 +80,9 @@ def main(a: Args) -> dict:
   port, checkpoint, device = ports.get(timeout=600)
   emb = embodiments.get(a.embodiment)
   rng = np.random.default_rng(0)
-  request = lambda: ({k: rng.integers(0, 256, (a.height, a.width, 3), np.uint8) for k in emb.views}
-                     | {emb.state_keys[0]: (1 + 0.1 * rng.standard_normal(emb.state_dim)).astype(
-                         np.float32)} | {k: np.zeros(0, np.float32) for k in emb.state_keys[1:]})
+  request = lambda: wire.observation(
+      {k: rng.integers(0, 256, (a.height, a.width, 3), np.uint8) for k in emb.views},
+      1 + 0.1 * rng.standard_normal(emb.state_dim), emb.state_keys)
   rows = []
   with PolicyClient(f"ws://127.0.0.1:{port}") as client:
     client.infer(request() | {"task": "benchmark the round trip"})

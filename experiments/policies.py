@@ -117,6 +117,16 @@ class ModelPolicy:
     self._latents = [{} for _ in seeds]      # env step -> latent, per episode
     self._last, self._plans, self._t = None, 0, 0
 
+  @property
+  def step(self) -> int:
+    """The env step the episodes are at (the sum of `executed` over the plans)."""
+    return self._t
+
+  @property
+  def plans(self) -> int:
+    """Plans made since `start`."""
+    return self._plans
+
   def _observation(self, obs) -> dict[str, np.ndarray]:
     cfg, n = self.cfg, len(obs)
     canv = [canvas.compose([o["views"][v] for v in self.views], self.layout,

@@ -86,12 +86,8 @@ class RemotePolicy:
     self._starts = [{"task": env.instruction, "seed": int(s.seed)} for env, s in zip(envs, specs)]
 
   def _request(self, obs: dict) -> dict:
-    keys = self.metadata["state_keys"]
-    state = np.asarray(obs["state"], np.float32)
-    request = {self.view_keys[v]: img for v, img in obs["views"].items() if v in self.view_keys}
-    request[keys[0]] = state
-    request.update({k: np.zeros(0, np.float32) for k in keys[1:]})
-    return request
+    views = {self.view_keys[v]: img for v, img in obs["views"].items() if v in self.view_keys}
+    return wire.observation(views, obs["state"], self.metadata["state_keys"])
 
   def plan(self, obs, live, executed) -> np.ndarray:
     chunks = np.zeros((len(obs), self.horizon, self.metadata["action_dim"]), np.float32)

@@ -68,8 +68,7 @@ class Session:
   def __init__(self, policy: ModelPolicy):
     self.policy = copy.copy(policy)
     self.emb = policy.emb
-    self.started, self.task = False, None
-    self.step, self.plans = 0, 0
+    self.task = None  # the episode's instruction; None before the first
 
   def observation(self, request: dict) -> dict:
     """The request's views and native state as a `ModelPolicy` observation."""
@@ -116,14 +115,14 @@ class Session:
       raise RequestError(f"reset: expected true or false, got {reset!r}")
     task = request.get("task")
     t0 = time.perf_counter()
-    if reset or not self.started:
+    if reset or self.task is None:
       seed = request.get("seed", 0)
       if not isinstance(task, str) or not task.strip():
         raise RequestError("task: an episode starts with its instruction (a non-empty string)")
       if not _is_int(seed) or seed < 0:
         raise RequestError(f"seed: expected an integer >= 0, got {seed!r}")
       self.policy.start([task], [int(seed)])
-      self.task, self.started, self.step, self.plans, executed = task, True, 0, 0, 0
+      self.task, executed = task, 0
     else:
       if task is not None and task != self.task:
         raise RequestError(f"task: {task!r} is not this episode's {self.task!r}; a new "
@@ -132,13 +131,10 @@ class Session:
       if not _is_int(executed) or not 0 <= executed <= h:
         raise RequestError(f"executed: how many actions of the last chunk ran since it came, "
                            f"an integer in [0, {h}], got {executed!r}")
-      executed = int(executed)
-      self.step += executed
-    chunk = self.policy.plan([obs], np.ones(1, bool), executed)[0]
+    chunk = self.policy.plan([obs], np.ones(1, bool), int(executed))[0]
     infer_ms = (time.perf_counter() - t0) * 1e3
-    self.plans += 1
-    return {"actions": np.asarray(chunk, np.float32), "episode_step": self.step,
-            "plan": self.plans - 1, "server_timing": {"infer_ms": infer_ms}}
+    return {"actions": np.asarray(chunk, np.float32), "episode_step": self.policy.step,
+            "plan": self.policy.plans - 1, "server_timing": {"infer_ms": infer_ms}}
 
 
 def _is_int(x) -> bool:
@@ -166,8 +162,8 @@ def warm_up(policy: ModelPolicy) -> float:
   emb, t0 = policy.emb, time.perf_counter()
   blank = {k: np.zeros((policy.cfg.canvas_height, policy.cfg.canvas_width, 3), np.uint8)
            for k in emb.views}
-  parts = np.array_split(np.ones(emb.state_dim, np.float32), len(emb.state_keys))
-  Session(policy).handle(blank | dict(zip(emb.state_keys, parts)) | {"task": "warm up"})
+  request = wire.observation(blank, np.ones(emb.state_dim, np.float32), emb.state_keys)
+  Session(policy).handle(request | {"task": "warm up"})
   return time.perf_counter() - t0
 
 
@@ -221,14 +217,14 @@ def make_server(policy: ModelPolicy, meta: dict, host: str, port: int):
           log.info("bad request from %s: %s", peer, err)
           ws.send(f"bad request: {err}")
     except ConnectionClosed as err:  # a robot that went away without a close frame
-      log.info("connection from %s lost after %d plans: %s", peer, session.plans, err)
+      log.info("connection from %s lost after %d plans: %s", peer, session.policy.plans, err)
       return
     except Exception:
       log.exception("plan failed for %s", peer)
       ws.send(traceback.format_exc())
       ws.close(1011, "internal error")
       return
-    log.info("connection from %s closed after %d plans", peer, session.plans)
+    log.info("connection from %s closed after %d plans", peer, session.policy.plans)
 
   return serve(handler, host, port, compression=None, max_size=None, process_request=health)
 

@@ -188,6 +188,12 @@ def held_out_open_loop(exp: Experiment, model: WorldActionModel, it: pipeline.Da
   return dict(open_loop.errors(chunk, a, m), **{"eval/action_rms": rms})
 
 
+def run_config(exp: Experiment, cfg: configs.ModelConfig) -> dict:
+  """The `config` a checkpoint's metadata records (`experiment_from_json` reads it back)."""
+  return {"experiment": json.loads(json.dumps(dataclasses.asdict(exp), default=str)),
+          "model": dataclasses.asdict(cfg)}
+
+
 def experiment_from_json(d: dict) -> Experiment:
   """The Experiment a checkpoint's metadata recorded (nested configs rebuilt)."""
   tuples = configs.json_tuples
@@ -229,8 +235,7 @@ def main(exp: Experiment) -> dict:
   state = partition.shard(state, state_sh)
 
   ckpt = TrainCheckpointer(str(workdir / "checkpoints"), max_to_keep=exp.keep)
-  config_json = {"experiment": json.loads(json.dumps(dataclasses.asdict(exp), default=str)),
-                 "model": dataclasses.asdict(cfg)}
+  config_json = run_config(exp, cfg)
   start = ckpt.latest_step()
   if start is not None:
     state, meta = ckpt.restore(state, shardings=state_sh)

@@ -39,6 +39,14 @@ def _decode(obj):
   return obj
 
 
+def observation(views: dict, state, state_keys) -> dict:
+  """A request's observation: the views under their keys, the state vector under the first
+  state key and empty vectors under the rest (the server concatenates an embodiment's state
+  keys in order)."""
+  empty = {k: np.zeros(0, np.float32) for k in state_keys[1:]}
+  return dict(views) | {state_keys[0]: np.asarray(state, np.float32)} | empty
+
+
 def pack(obj: Any) -> bytes:
   return msgpack.packb(obj, default=_encode, use_bin_type=True)
 

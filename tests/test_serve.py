@@ -1,8 +1,6 @@
 """The policy server: a checkpoint served from a real subprocess over a WebSocket plans what the
 in-process policy plans, rejects bad requests by field, and keeps connections apart."""
 
-import dataclasses
-import json
 import queue
 import re
 import subprocess
@@ -64,9 +62,8 @@ def workdir(tmp_path_factory):
   exp = train_entry.Experiment()
   ckpt = TrainCheckpointer(str(d / "checkpoints"), async_save=False)
   ckpt.save(train.create_train_state(model, exp.optim), {
-      "config": {"experiment": json.loads(json.dumps(dataclasses.asdict(exp), default=str)),
-                 "model": dataclasses.asdict(cfg)},
-      "stats": {suite.EMBODIMENT: stats.to_json()}, "data": {}})
+      "config": train_entry.run_config(exp, cfg), "stats": {suite.EMBODIMENT: stats.to_json()},
+      "data": {}})
   ckpt.close()
   return str(d)
 
@@ -100,7 +97,7 @@ def _request(seed: int = 0, **extra) -> dict:
   obs = env.reset(seed)
   env.close()
   views = {suite.VIEW_KEYS[v]: img for v, img in obs["views"].items()}
-  return views | {"observation.state": obs["state"]} | extra
+  return wire.observation(views, obs["state"], ["observation.state"]) | extra
 
 
 def test_served_rollout_equals_the_in_process_one(workdir, server):
