@@ -3,19 +3,23 @@ work add to the model's plan.
 
     python -m experiments.bench_serve --height 480 --width 640      # untrained tiny model
     python -m experiments.bench_serve --workdir runs/demo --calls 100  # a checkpoint
+    python -m experiments.bench_serve --clients 8 --max-batch 8      # 8 robots in lockstep
 
 Serves the policy from a child process (`experiments.serve`, a free port) and times
-`--calls` requests of one episode from a client (`experiments.remote_policy`), every view an
+`--calls` rounds of `--clients` episodes (`experiments.remote_policy`; each round sends
+every client's request, then awaits the replies, as lockstep robots would), every view an
 image of the given size. Reports the client's round trip (p50/p99), the server's `infer_ms`
 (the policy's plan: canvas, encoders, the device call, native actions), the difference
-(msgpack and the socket, both ways) and the request's size. Without `--workdir`: the `tiny`
-model untrained, with unit Sawyer statistics.
+(msgpack and the socket, both ways), the request's size, the rows per device call and the
+plans a second. Without `--workdir`: the `tiny` model untrained, with unit Sawyer
+statistics.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import multiprocessing
+import time
 
 import jax
 import numpy as np
@@ -23,6 +27,7 @@ import tyro
 from flax import nnx
 
 from experiments import benchlog, serve, wire
+from experiments.batching import PlanBatcher
 from experiments.policies import ModelPolicy
 from experiments.remote_policy import PolicyClient
 from input_pipeline import canonical, embodiments, normalization
@@ -39,6 +44,9 @@ class Args:
   calls: int = 50
   warmup: int = 3
   flow_steps: int = 10
+  clients: int = 1                  # episodes served at once (lockstep rounds)
+  max_batch: int = 8                # the server's --max-batch (1: one plan a device call)
+  batch_wait_ms: float = 0.0        # the server's --batch-wait-ms
   out: str | None = None
 
 
@@ -53,19 +61,20 @@ def _unit_stats(emb: embodiments.Embodiment) -> normalization.EmbodimentStats:
 def _policy(a: Args) -> tuple[ModelPolicy, dict]:
   if a.workdir:
     return serve.build_policy(serve.Args(workdir=a.workdir, embodiment=a.embodiment,
-                                         flow_steps=a.flow_steps))
+                                         flow_steps=a.flow_steps, max_batch=a.max_batch))
   emb = embodiments.get(a.embodiment)
   model = WorldActionModel(configs.get("tiny"), rngs=nnx.Rngs(0))
   policy = ModelPolicy(model, _unit_stats(emb), emb.name, {k: k for k in emb.views},
                        flow_steps=a.flow_steps)
-  return policy, serve.metadata(policy, None, "untrained tiny")
+  return policy, serve.metadata(policy, None, "untrained tiny", a.max_batch)
 
 
 def _serve(a: Args, ports) -> None:
   """The server process: the policy, warmed up, on a free port (sent back through `ports`)."""
   policy, meta = _policy(a)
-  serve.warm_up(policy)
-  with serve.make_server(policy, meta, "127.0.0.1", 0) as server:
+  batcher = PlanBatcher(policy.planner, a.max_batch, a.batch_wait_ms)
+  serve.warm_up(policy, batcher)
+  with batcher, serve.make_server(policy, batcher, meta, "127.0.0.1", 0) as server:
     ports.put((server.socket.getsockname()[1], meta["checkpoint"], jax.devices()[0].device_kind))
     server.serve_forever()
 
@@ -83,21 +92,33 @@ def main(a: Args) -> dict:
   request = lambda: wire.observation(
       {k: rng.integers(0, 256, (a.height, a.width, 3), np.uint8) for k in emb.views},
       1 + 0.1 * rng.standard_normal(emb.state_dim), emb.state_keys)
+  clients = [PolicyClient(f"ws://127.0.0.1:{port}") for _ in range(a.clients)]
   rows = []
-  with PolicyClient(f"ws://127.0.0.1:{port}") as client:
-    client.infer(request() | {"task": "benchmark the round trip"})
-    for i in range(a.warmup + a.calls):
-      reply = client.infer(request() | {"executed": 8})
-      if i >= a.warmup:
-        rows.append((reply["client_timing"]["round_trip_ms"], reply["server_timing"]["infer_ms"]))
+  for i in range(1 + a.warmup + a.calls):
+    if i == 1 + a.warmup:
+      t0 = time.perf_counter()
+    start = {"task": "benchmark the round trip", "seed": 0} if i == 0 else {"executed": 8}
+    for c in clients:
+      c.send(request() | start)
+    for c in clients:
+      reply = c.receive()
+      if i > a.warmup:
+        rows.append((reply["client_timing"]["round_trip_ms"], reply["server_timing"]["infer_ms"],
+                     reply["server_timing"]["batch"]))
+  elapsed = time.perf_counter() - t0
+  for c in clients:
+    c.close()
   proc.terminate()
   proc.join(timeout=30)
-  trip, infer = np.array(rows).T
+  trip, infer, batch = np.array(rows).T
   pct = lambda x, q: round(float(np.percentile(x, q)), 3)
   return benchlog.emit({
       "bench": "serve", "device": device, "checkpoint": checkpoint, "embodiment": emb.name,
       "views": len(emb.views), "image": [a.height, a.width], "calls": a.calls,
       "flow_steps": a.flow_steps, "request_bytes": len(wire.pack(request())),
+      "clients": a.clients, "max_batch": a.max_batch,
+      "batch_wait_ms": a.batch_wait_ms, "batch_mean": round(float(batch.mean()), 2),
+      "plans_per_s": round(a.clients * a.calls / elapsed, 1),
       "round_trip_ms_p50": pct(trip, 50), "round_trip_ms_p99": pct(trip, 99),
       "infer_ms_p50": pct(infer, 50), "infer_ms_p99": pct(infer, 99),
       "transport_ms_p50": pct(trip - infer, 50), "transport_ms_p99": pct(trip - infer, 99)},

@@ -5,8 +5,10 @@
         --prefix 0 4 --perturbations none all:1 all:3 --out runs/eval
 
 Tasks come from both suites (Meta-World Sawyer, simulated ALOHA); each suite gets its own
-policy instance (embodiment, statistics, action box). The grid is policies (training workdirs, or `expert` / `random` as references) x flow steps x
-replan interval x RTC prefix x perturbation; each cell rolls out `--episodes` held-out seeds
+policy instance (embodiment, statistics, action box). The grid is policies (training
+workdirs; `ws://host:port`, a checkpoint served by `experiments.serve`, whose flow steps and
+prefix are the server's; `expert` / `random` as references) x flow steps x replan interval x
+RTC prefix x perturbation; each cell rolls out `--episodes` held-out seeds
 (from embedded.HELD_OUT_SEED) of every task, all episodes of a cell in one lockstep batch so
 the model plans for all of them in one jitted call. `all:k` expands to every axis at level k.
 Writes `episodes.csv` (one row per episode), `summary.csv`, `results.md` (success % with 95%
@@ -36,7 +38,7 @@ CONFIG_KEYS = ("policy", "flow_steps", "replan_every", "prefix")
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-  policies: tuple[str, ...] = ("random", "expert")   # workdirs, "random", "expert"
+  policies: tuple[str, ...] = ("random", "expert")   # workdirs, ws:// servers, "random", "expert"
   tasks: tuple[str, ...] = embedded.SIM_TASKS
   episodes: int = 10                                 # per task and cell
   flow_steps: tuple[int, ...] = (10,)
@@ -60,11 +62,23 @@ def expand(perturbations) -> list[Perturbation]:
   return list(dict.fromkeys(out))
 
 
+def served(name: str) -> bool:
+  return name.startswith(("ws://", "wss://"))
+
+
+def _label(name: str) -> str:
+  """A policy's name in the recording's entity paths."""
+  return name.split("://", 1)[1].replace(":", "-") if served(name) else Path(name).name
+
+
 def make_policy(name: str, flow_steps: int, prefix: int, seed: int, suite):
   if name == "expert":
     return closed_loop.ExpertPolicy()
   if name == "random":
     return closed_loop.RandomPolicy(suite.ACTION_LOW, suite.ACTION_HIGH)
+  if served(name):
+    from experiments.remote_policy import RemotePolicy
+    return RemotePolicy(name, suite.VIEW_KEYS, suite.EMBODIMENT)
   from experiments.policies import ModelPolicy  # jax only when a model is evaluated
   return ModelPolicy.from_workdir(name, suite.EMBODIMENT, suite.VIEW_KEYS, flow_steps=flow_steps,
                                   prefix_len=prefix, seed=seed)
@@ -85,10 +99,11 @@ def open_loop(workdir: str, batches: int) -> dict:
 
 
 def cells(a: Args):
-  """(policy, flow_steps, replan, prefix) configurations; references collapse to one each."""
+  """(policy, flow_steps, replan, prefix) configurations; references collapse to one each,
+  a served policy to one per replan interval (its flow steps and prefix are the server's)."""
   seen = set()
   for pol, f, k, d in itertools.product(a.policies, a.flow_steps, a.replan_every, a.prefix):
-    if pol in ("expert", "random"):
+    if pol in ("expert", "random") or served(pol):
       f, d = 0, 0
       k = 1 if pol == "expert" else k
     if (pol, f, k, d) not in seen:
@@ -104,7 +119,7 @@ def main(a: Args) -> list[dict]:
     groups.setdefault(suite_of(task), []).append(task)
   rows, recorded = [], []
   for pol in a.policies:
-    if a.open_loop_batches and pol not in ("expert", "random"):
+    if a.open_loop_batches and pol not in ("expert", "random") and not served(pol):
       ol = open_loop(pol, a.open_loop_batches)
       (out / f"open_loop-{Path(pol).name}.json").write_text(json.dumps(ol, indent=1))
       print(f"{pol} open loop:", {k: round(v, 4) for k, v in ol.items() if not isinstance(v, list)})
@@ -115,6 +130,8 @@ def main(a: Args) -> list[dict]:
       except KeyError as err:   # a checkpoint without this embodiment's statistics
         print(f"skipping {tasks} for {pol}: {err}")
         continue
+      if served(pol):
+        f, d = policy.metadata["flow_steps"], policy.metadata["prefix_len"]
       for p in expand(a.perturbations):
         rows_before = len(rows)
         specs = [closed_loop.EpisodeSpec(task, embedded.HELD_OUT_SEED + i, p)
@@ -129,11 +146,13 @@ def main(a: Args) -> list[dict]:
                        "axis": p.axis, "level": p.level, "task": ep.spec.task,
                        "seed": ep.spec.seed, "success": int(ep.success), "steps": ep.steps,
                        "continuity": closed_loop.continuity_ratio(ep.actions, ep.plan_starts)})
-        recorded += [(f"{Path(pol).name}/f{f}-k{k}-d{d}/{e.spec.task}-{e.spec.seed}", e)
+        recorded += [(f"{_label(pol)}/f{f}-k{k}-d{d}/{e.spec.task}-{e.spec.seed}", e)
                      for e in eps if keep(e.spec)]
         ok = sum(r["success"] for r in rows[rows_before:])
         print(f"{pol} f={f} k={k} d={d} {p.label()} {tasks}: {ok}/{len(eps)} in {wall:.1f}s",
               flush=True)
+      if served(pol):
+        policy.close()
   report.write_csv(rows, out / "episodes.csv")
   summary = report.aggregate(rows, [*CONFIG_KEYS, "task", "axis", "level"])
   report.write_csv(summary, out / "summary.csv")

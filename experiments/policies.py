@@ -148,6 +148,13 @@ class ModelPolicy:
             "action_mask": np.broadcast_to(self.action_mask, (n, *self.action_mask.shape)).copy()}
 
   def plan(self, obs, live, executed):
+    request = self.prepare(obs, executed)
+    return self.finish(np.asarray(self.planner.plan(**request)), obs)
+
+  def prepare(self, obs, executed: int) -> dict:
+    """The host half of a plan: `Planner.plan`'s keyword arguments for these observations
+    (a batcher may stack several episodes' before one device call; `finish` takes the rows
+    back). Advances the episode by `executed` steps."""
     self._t += executed
     batch = self._observation(obs)
     n, h = len(obs), self.horizon
@@ -157,8 +164,11 @@ class ModelPolicy:
       d = min(self.prefix_len, h - executed)
       prefix[:, :d] = self._last[:, executed:executed + d]
     ids = np.array([s * 100_003 + self._plans for s in self._seeds], np.uint32)
-    chunk = np.asarray(self.planner.plan(batch, self._keys(ids), self._text_kv,
-                                         jnp.asarray(prefix), d))
+    return {"observation": batch, "rng": self._keys(ids), "instruction": self._text_kv,
+            "prefix": prefix, "prefix_len": np.full(n, d, np.int32)}
+
+  def finish(self, chunk: np.ndarray, obs) -> np.ndarray:
+    """Normalised canonical chunks [N, H, 80] from `Planner.plan` -> native actions."""
     self._last, self._plans = chunk, self._plans + 1
     canonical = normalization.unnormalize(chunk, self.stats.action, self.stats.mode)
     return to_native(self.emb, canonical, np.stack([o["state"] for o in obs]))

@@ -9,7 +9,8 @@ websockets only (no jax), so it runs in the robot's own environment.
 
 `RemotePolicy` is `envs.closed_loop`'s policy protocol over one connection per episode, so
 `closed_loop.run(make_env, specs, RemotePolicy(url, suite.VIEW_KEYS))` evaluates a served
-checkpoint exactly as the in-process `ModelPolicy` does.
+checkpoint as the in-process `ModelPolicy` does; the lockstep episodes' requests go out
+together, and the server plans them in one device call.
 """
 
 from __future__ import annotations
@@ -41,10 +42,18 @@ class PolicyClient:
 
   def infer(self, request: dict) -> dict:
     """The server's reply, plus `client_timing.round_trip_ms` (send to receive)."""
-    t0 = time.perf_counter()
+    self.send(request)
+    return self.receive()
+
+  def send(self, request: dict) -> None:
+    """`infer`'s first half: requests sent on several connections before any reply is
+    awaited are planned together (the server batches concurrent plans)."""
+    self._sent = time.perf_counter()
     self.ws.send(wire.pack(request))
+
+  def receive(self) -> dict:
     reply = self.ws.recv()
-    round_trip = (time.perf_counter() - t0) * 1e3
+    round_trip = (time.perf_counter() - self._sent) * 1e3
     if isinstance(reply, str):
       raise ServerError(reply)
     out = wire.unpack(reply)
@@ -65,13 +74,17 @@ class RemotePolicy:
   """`envs.closed_loop.Policy` over a served checkpoint: a connection per episode.
 
   `view_keys`: env view name -> the embodiment's view key (a suite's VIEW_KEYS); the env's
-  state vector goes under the first state key (the server concatenates its state keys)."""
+  state vector goes under the first state key (the server concatenates its state keys).
+  `embodiment`: the robot the caller drives; a server of another is refused (KeyError, as
+  `ModelPolicy.from_workdir` refuses a checkpoint without its statistics)."""
 
-  def __init__(self, url: str, view_keys: dict[str, str]):
+  def __init__(self, url: str, view_keys: dict[str, str], embodiment: str | None = None):
     self.url, self.view_keys = url, dict(view_keys)
     probe = PolicyClient(url)
     self.metadata = probe.metadata
     probe.close()
+    if embodiment is not None and self.metadata["embodiment"] != embodiment:
+      raise KeyError(f"{url} serves {self.metadata['embodiment']}, not {embodiment}")
     self.horizon = self.metadata["horizon"]
     missing = sorted(set(self.metadata["views"]) - set(self.view_keys.values()))
     if missing:
@@ -91,14 +104,17 @@ class RemotePolicy:
 
   def plan(self, obs, live, executed) -> np.ndarray:
     chunks = np.zeros((len(obs), self.horizon, self.metadata["action_dim"]), np.float32)
-    for i in np.nonzero(live)[0]:
+    live = np.nonzero(live)[0]
+    for i in live:  # every episode's request first: the server plans them in one batch
       request = self._request(obs[i])
       if self._starts[i] is not None:
         request |= self._starts[i]
         self._starts[i] = None
       else:
         request["executed"] = int(executed)
-      reply = self._clients[i].infer(request)
+      self._clients[i].send(request)
+    for i in live:
+      reply = self._clients[i].receive()
       chunks[i] = reply["actions"]
       self.timings.append(reply["server_timing"] | reply["client_timing"])
     return chunks

@@ -7,8 +7,9 @@ prints `serving <embodiment> on ws://HOST:PORT` once the model is compiled (a wa
 runs first, so no robot waits on XLA). Each connection is one robot's episode stream: the
 policy (`experiments.policies.ModelPolicy`, the closed-loop evaluation's) is shared, its
 compiled planner and encoders too, and every connection keeps its own latent history,
-instruction cache and RTC prefix. Connections are served in threads; each plan is one
-device call.
+instruction cache and RTC prefix. Connections are served in threads; plans that arrive
+together go to the device as one batched call (`experiments.batching`, up to `--max-batch`
+rows), so robots served at once wait little longer than one alone.
 
 Protocol (`wire.PROTOCOL`; frames are msgpack maps, arrays as openpi's `msgpack_numpy`, so an
 openpi `WebsocketClientPolicy` can talk to it; `experiments.remote_policy` is the client):
@@ -20,7 +21,9 @@ openpi `WebsocketClientPolicy` can talk to it; `experiments.remote_policy` is th
   actions of the last chunk ran since it came (a repeated `task` must be the episode's);
 - the reply: `actions` float32 [horizon, action_dim] in the robot's native action space,
   `episode_step` (the step the chunk starts at), `plan` (its index in the episode) and
-  `server_timing` (`infer_ms`: the episode's start, if any, and the plan);
+  `server_timing` (`infer_ms`: the episode's start, if any, and the plan; `batch`: the
+  rows planned in the same device call; `queue_ms`, `device_ms`: waiting for the device,
+  and its call);
 - a request the server cannot plan from gets a text frame naming the field, and the
   connection stays open; an internal error gets its traceback and closes the connection
   (code 1011);
@@ -39,6 +42,7 @@ import numpy as np
 import tyro
 
 from experiments import wire
+from experiments.batching import PlanBatcher
 from experiments.policies import ModelPolicy, load_checkpoint
 from input_pipeline import embodiments, normalization
 
@@ -59,14 +63,17 @@ class Args:
   flow_steps: int = 10
   prefix_len: int = 0               # RTC: actions of the last chunk kept as the next prefix
   seed: int = 0
+  max_batch: int = 8                # plans of concurrent connections joined into one call
+  batch_wait_ms: float = 0.0        # > 0: wait this long for more plans to join a call
 
 
 class Session:
   """One connection's episode on the shared policy: a shallow copy, so the compiled planner
-  and the encoders are shared and the episode state (`ModelPolicy.start`) is its own."""
+  and the encoders are shared and the episode state (`ModelPolicy.start`) is its own; its
+  device calls go through the shared batcher."""
 
-  def __init__(self, policy: ModelPolicy):
-    self.policy = copy.copy(policy)
+  def __init__(self, policy: ModelPolicy, batcher: PlanBatcher):
+    self.policy, self.batcher = copy.copy(policy), batcher
     self.emb = policy.emb
     self.task = None  # the episode's instruction; None before the first
 
@@ -131,10 +138,13 @@ class Session:
       if not _is_int(executed) or not 0 <= executed <= h:
         raise RequestError(f"executed: how many actions of the last chunk ran since it came, "
                            f"an integer in [0, {h}], got {executed!r}")
-    chunk = self.policy.plan([obs], np.ones(1, bool), int(executed))[0]
+    chunk, timing = self.batcher.plan(self.policy.prepare([obs], int(executed)))
+    actions = self.policy.finish(chunk, [obs])[0]
     infer_ms = (time.perf_counter() - t0) * 1e3
-    return {"actions": np.asarray(chunk, np.float32), "episode_step": self.policy.step,
-            "plan": self.policy.plans - 1, "server_timing": {"infer_ms": infer_ms}}
+    return {"actions": np.asarray(actions, np.float32), "episode_step": self.policy.step,
+            "plan": self.policy.plans - 1,
+            "server_timing": {"infer_ms": infer_ms, "batch": timing.batch,
+                              "queue_ms": timing.queue_ms, "device_ms": timing.device_ms}}
 
 
 def _is_int(x) -> bool:
@@ -147,23 +157,27 @@ def _describe(x) -> str:
   return type(x).__name__
 
 
-def metadata(policy: ModelPolicy, step: int | None, workdir: str) -> dict:
+def metadata(policy: ModelPolicy, step: int | None, workdir: str, max_batch: int) -> dict:
   emb = policy.emb
   return {"protocol": wire.PROTOCOL, "embodiment": emb.name, "views": list(emb.views),
           "state_keys": list(emb.state_keys), "state_dim": emb.state_dim,
           "action_dim": emb.action_dim, "horizon": policy.horizon,
           "prefix_len": policy.prefix_len, "flow_steps": policy.flow_steps,
+          "max_batch": max_batch,
           "checkpoint": workdir, "checkpoint_step": step}
 
 
-def warm_up(policy: ModelPolicy) -> float:
-  """One plan on a blank observation (compiles the planner; the state is ones, valid for
-  every registered embodiment where zeros are not: a zero quaternion); seconds it took."""
+def warm_up(policy: ModelPolicy, batcher: PlanBatcher) -> float:
+  """Plans on a blank observation, at every batch size the batcher pads to (compiles the
+  planner; the state is ones, valid for every registered embodiment where zeros are not: a
+  zero quaternion); seconds it took."""
   emb, t0 = policy.emb, time.perf_counter()
   blank = {k: np.zeros((policy.cfg.canvas_height, policy.cfg.canvas_width, 3), np.uint8)
            for k in emb.views}
   request = wire.observation(blank, np.ones(emb.state_dim, np.float32), emb.state_keys)
-  Session(policy).handle(request | {"task": "warm up"})
+  session = Session(policy, batcher)
+  session.handle(request | {"task": "warm up"})
+  batcher.warm_up(session.policy.prepare([session.observation(request)], 0))
   return time.perf_counter() - t0
 
 
@@ -185,12 +199,12 @@ def build_policy(a: Args) -> tuple[ModelPolicy, dict]:
   policy = ModelPolicy(model, normalization.EmbodimentStats.from_json(meta["stats"][name]),
                        name, {k: k for k in emb.views}, flow_steps=a.flow_steps,
                        prefix_len=a.prefix_len, seed=a.seed)
-  return policy, metadata(policy, meta["step"], a.workdir)
+  return policy, metadata(policy, meta["step"], a.workdir, a.max_batch)
 
 
-def make_server(policy: ModelPolicy, meta: dict, host: str, port: int):
-  """A `websockets` sync server for `policy` (compile it first: `warm_up`); its
-  `serve_forever` blocks, `shutdown` from another thread stops it."""
+def make_server(policy: ModelPolicy, batcher: PlanBatcher, meta: dict, host: str, port: int):
+  """A `websockets` sync server for `policy`, planning through `batcher` (compile both
+  first: `warm_up`); its `serve_forever` blocks, `shutdown` from another thread stops it."""
   from websockets.sync.server import serve
 
   def health(connection, request):  # plain HTTP GET /healthz: 200 once serving (probes)
@@ -200,7 +214,7 @@ def make_server(policy: ModelPolicy, meta: dict, host: str, port: int):
 
   def handler(ws):
     from websockets.exceptions import ConnectionClosed
-    session, peer = Session(policy), ws.remote_address
+    session, peer = Session(policy, batcher), ws.remote_address
     log.info("connection from %s", peer)
     ws.send(wire.pack(meta))
     try:
@@ -231,8 +245,9 @@ def make_server(policy: ModelPolicy, meta: dict, host: str, port: int):
 
 def main(a: Args) -> None:
   policy, meta = build_policy(a)
-  meta["warmup_s"] = round(warm_up(policy), 3)
-  with make_server(policy, meta, a.host, a.port) as server:
+  batcher = PlanBatcher(policy.planner, a.max_batch, a.batch_wait_ms)
+  meta["warmup_s"] = round(warm_up(policy, batcher), 3)
+  with batcher, make_server(policy, batcher, meta, a.host, a.port) as server:
     host, port = server.socket.getsockname()[:2]
     print(f"serving {meta['embodiment']} on ws://{host}:{port} "
           f"(checkpoint step {meta['checkpoint_step']}, warm-up {meta['warmup_s']} s)",

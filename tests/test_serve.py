@@ -1,5 +1,6 @@
 """The policy server: a checkpoint served from a real subprocess over a WebSocket plans what the
-in-process policy plans, rejects bad requests by field, and keeps connections apart."""
+in-process policy plans, rejects bad requests by field, keeps connections apart and plans
+concurrent ones in one device call."""
 
 import queue
 import re
@@ -70,10 +71,12 @@ def workdir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(workdir):
-  """`python -m experiments.serve` in a subprocess on a free port: its ws:// URL."""
+  """`python -m experiments.serve` in a subprocess on a free port: its ws:// URL. Plans
+  wait up to 200 ms for a second to share their device call (two at most), so requests
+  sent together are planned together."""
   proc = subprocess.Popen(
       [sys.executable, "-m", "experiments.serve", "--workdir", workdir, "--port", "0",
-       "--flow-steps", "2", "--seed", "5"],
+       "--flow-steps", "2", "--seed", "5", "--max-batch", "2", "--batch-wait-ms", "200"],
       cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   lines: queue.Queue = queue.Queue()
   threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
@@ -114,9 +117,41 @@ def test_served_rollout_equals_the_in_process_one(workdir, server):
   assert np.abs(here.actions).max() > 0.05 and np.ptp(here.actions, axis=0).max() > 0.05
   np.testing.assert_array_equal(there.actions, here.actions)
   for t in remote.timings:
-    assert 0 < t["infer_ms"] <= t["round_trip_ms"]
+    assert 0 < t["infer_ms"] <= t["round_trip_ms"] and t["batch"] == 1
+    assert 0 < t["device_ms"] < t["infer_ms"]
   print("served plans: infer / round trip ms",
         [(round(t["infer_ms"], 1), round(t["round_trip_ms"], 1)) for t in remote.timings])
+
+
+def test_lockstep_episodes_are_planned_in_one_device_call(workdir, server):
+  """Two served episodes in lockstep: their requests go out together and share each device
+  call, and each equals the in-process batched rollout (to float rounding: a batch of two
+  on the server, XLA may tile otherwise than for the in-process pair)."""
+  make = lambda task: suite.SawyerTask(task, size=(48, 64))
+  specs = [closed_loop.EpisodeSpec("reach-v3", 1000), closed_loop.EpisodeSpec("push-v3", 1001)]
+  local = ModelPolicy.from_workdir(workdir, suite.EMBODIMENT, suite.VIEW_KEYS, flow_steps=2, seed=5)
+  remote = RemotePolicy(server, suite.VIEW_KEYS)
+  here = closed_loop.run(make, specs, local, replan_every=6, max_steps=8)
+  there = closed_loop.run(make, specs, remote, replan_every=6, max_steps=8)
+  remote.close()
+  assert [t["batch"] for t in remote.timings] == [2] * 4  # 2 plans x 2 episodes
+  assert not np.allclose(here[0].actions, here[1].actions)
+  for a, b in zip(here, there):
+    assert a.plan_starts == b.plan_starts == [0, 6]
+    np.testing.assert_allclose(b.actions, a.actions, atol=1e-4, rtol=0)
+
+
+def test_evaluation_sweep_runs_against_a_served_checkpoint(server, tmp_path):
+  """`experiments.evaluate --policies ws://...`: the server's flow steps recorded, a suite
+  of another embodiment skipped with the reason, the episodes written like any policy's."""
+  from experiments import evaluate
+  rows = evaluate.main(evaluate.Args(policies=(server,), tasks=("reach-v3", "transfer-cube"),
+                                     episodes=2, max_steps=10, record=1, out=str(tmp_path)))
+  assert [(r["policy"], r["task"], r["flow_steps"], r["prefix"]) for r in rows] == [
+      (server, "reach-v3", 2, 0)] * 2
+  assert all(r["steps"] == 10 for r in rows)
+  assert (tmp_path / "rollouts.rrd").stat().st_size > 10_000
+  assert server in (tmp_path / "results.md").read_text()
 
 
 def test_health_probe_answers_plain_http(server):
@@ -158,7 +193,8 @@ def test_bad_requests_name_their_field_and_keep_the_connection(server):
 
 def test_connections_keep_their_own_episodes(server):
   """Two robots, interleaved or at once, plan what each plans alone: no episode state leaks
-  from one connection to another, and a reset starts an episode over."""
+  from one connection to another, and a reset starts an episode over. Interleaved plans go
+  alone (bit for bit); plans at once share a device call (to float rounding)."""
   tasks = ("reach the red goal", "stay still")
   # Rendered here, once: the threads below only talk to the server.
   requests = {t: [_request(1, task=t), _request(2, executed=3), _request(3, executed=3)]
@@ -184,10 +220,10 @@ def test_connections_keep_their_own_episodes(server):
   for t in threads:
     t.join(timeout=300)
   for task in tasks:
-    for how, got in (("interleaved", interleaved[task]), ("concurrent", concurrent[task])):
-      assert len(got) == 3, how
-      for x, y in zip(got, alone[task]):
-        np.testing.assert_array_equal(x, y, err_msg=how)
+    assert len(interleaved[task]) == len(concurrent[task]) == 3
+    for x, y, z in zip(interleaved[task], concurrent[task], alone[task]):
+      np.testing.assert_array_equal(x, z, err_msg="interleaved")
+      np.testing.assert_allclose(y, z, atol=2e-5, rtol=0, err_msg="concurrent")
   with PolicyClient(server) as c:
     run(c, tasks[1])
     again = c.infer(_request(1, task=tasks[1], reset=True))
@@ -207,8 +243,10 @@ def test_build_policy_picks_and_checks_the_embodiment(workdir):
 
 def test_round_trip_bench_separates_transport_from_the_plan():
   from experiments import bench_serve
-  r = bench_serve.main(bench_serve.Args(height=48, width=64, calls=4, warmup=1, flow_steps=2))
+  r = bench_serve.main(bench_serve.Args(height=48, width=64, calls=4, warmup=1, flow_steps=2,
+                                        clients=2, max_batch=2, batch_wait_ms=200))
   assert r["device"] == "cpu" and r["views"] == 2 and r["calls"] == 4
+  assert r["batch_mean"] == 2 and r["plans_per_s"] > 0
   assert 2 * 48 * 64 * 3 < r["request_bytes"] < 2 * 48 * 64 * 3 + 1000
   assert 0 < r["infer_ms_p50"] < r["round_trip_ms_p50"]
   assert 0 < r["transport_ms_p50"] <= r["transport_ms_p99"]

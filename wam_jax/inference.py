@@ -119,7 +119,8 @@ class Planner:
 
   def plan(self, observation, rng: jax.Array, instruction=None, prefix=None,
            prefix_len=0) -> jax.Array:
-    """[B, H_a, 80] normalized canonical chunk for `observation`; `rng`: one key or [B]."""
+    """[B, H_a, 80] normalized canonical chunk for `observation`; `rng`: one key or [B];
+    `prefix_len`: one for the batch or [B] (rows of several episodes, a batching server)."""
     if self.stage_inputs:
       return self._plan_staged(self.leaves, self.stage(observation, rng, prefix, prefix_len),
                                _maybe_dict(instruction), str(jax.random.key_impl(rng)))
