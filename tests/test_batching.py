@@ -86,11 +86,14 @@ def test_concurrent_plans_share_calls_and_equal_plans_alone(policy, observations
 
 
 def test_a_partial_batch_is_padded_and_rows_still_match(policy, observations):
-  """Three rows pad to four with copies of the first; the copies never reach a caller."""
+  """Three requests pad to four with a copy of the first; the copy never reaches a caller,
+  and no program compiles after the warm-up."""
   eps = _episodes(policy, 3)
   requests = [ep.prepare([obs], 0) for ep, obs in zip(eps, observations)]
   alone = [np.asarray(policy.planner.plan(**r)) for r in requests]
   with PlanBatcher(policy.planner, max_batch=4, wait_ms=1000) as batcher:
+    batcher.warm_up(requests[0])
+    compiled = batcher._join._cache_size(), policy.planner._plan._cache_size()
     out = [None] * 3
     threads = [threading.Thread(target=lambda i=i: out.__setitem__(i, batcher.plan(requests[i])))
                for i in range(3)]
@@ -98,6 +101,8 @@ def test_a_partial_batch_is_padded_and_rows_still_match(policy, observations):
       t.start()
     for t in threads:
       t.join(timeout=300)
+    assert (batcher._join._cache_size(), policy.planner._plan._cache_size()) == compiled
+    assert compiled[0] == 2  # joins for sizes 2 and 4
   for (chunk, timing), a in zip(out, alone):
     assert (timing.batch, timing.padded_to) == (3, 4)
     np.testing.assert_allclose(chunk, a, atol=2e-5, rtol=0)
@@ -129,7 +134,7 @@ def test_failures_reach_every_caller_and_the_worker_goes_on(policy, observations
     assert len(errors) == 2
     chunk, _ = batcher.plan(request)  # still serving
     assert chunk.shape == (1, policy.horizon, policy.cfg.canonical_dim)
-    with pytest.raises(ValueError, match="1 to 2"):
+    with pytest.raises(ValueError, match="one episode, this one 3"):
       batcher.plan(_episodes(policy, 1)[0].prepare(observations[:3], 0))
   with pytest.raises(RuntimeError, match="closed"):
     batcher.plan(request)
