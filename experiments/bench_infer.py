@@ -8,7 +8,8 @@ Parameters are built once and cast to bf16 (inference reads them once per call);
 variant is compiled and timed against the same weights. A variant is space-separated
 `key=value`: `unroll` (layer-scan unroll), `flow_unroll`, `serve` (the `serving.prepare`
 layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
-`instruction` (prefill with the episode's cached instruction K/V), `stage` (`plan` on
+`instruction` (prefill with the episode's cached instruction K/V), `batch` (B copies of the
+observation: what a batching server's call of B episodes costs), `stage` (`plan` on
 inputs staged into kept buffers: `Planner(stage_inputs=True)`), `loop_impl` (the config's
 `action_attention_impl`: `xla`, `cudnn` or `pallas`), `impl` / `kernel` (`attention_impl` / `attention_kernel`, e.g.
 `impl=xla kernel=dense` for the prefill), or an `xla_*` compiler option for that compile. Reports
@@ -63,7 +64,7 @@ def pct(xs, q):
   return round(1e3 * float(np.percentile(xs, q)), 2)
 
 
-VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
+VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage", "batch",
                 "loop_impl", "impl", "kernel", "splits", "max_block", "merge", "own", "fused",
                 "gelu", "norm", "rsplits", "xla_*")
 
@@ -71,7 +72,7 @@ VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instructio
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
   """"serve=1 unroll=30 xla_flag=v" -> (config overrides, layout options, compiler options)."""
   overrides, layout, options = {}, {"serve": False, "fuse": True, "unstack": True,
-                                    "instruction": False, "stage": False}, {}
+                                    "instruction": False, "stage": False, "batch": 1}, {}
   for item in text.split():
     key, _, value = item.partition("=")
     if key.startswith("xla_"):
@@ -82,6 +83,8 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["flow_unroll"] = bool(int(value))
     elif key in ("serve", "fuse", "unstack", "instruction", "stage"):
       layout[key] = bool(int(value))
+    elif key == "batch":
+      layout[key] = int(value)
     elif key == "loop_impl":
       overrides["action_attention_impl"] = value
     elif key == "impl":  # every attention call (the loop's too unless loop_impl is given)
@@ -132,8 +135,9 @@ def floors(a: Args, vcfg, layout: dict) -> dict:
   rate, whichever is larger."""
   counts = count_params(vcfg)
   nbytes = {k: 2 * counts[k] for k in ("video_expert", "action_expert")}  # bf16 weights
-  pf = flops.prefill_flops(vcfg, instruction_cached=layout["instruction"])
-  sf = flops.action_step_flops(vcfg)
+  b = layout.get("batch", 1)
+  pf = flops.prefill_flops(vcfg, b, instruction_cached=layout["instruction"])
+  sf = flops.action_step_flops(vcfg, b)
   floor_pre = max(nbytes["video_expert"] / a.bandwidth, pf / a.peak)
   floor_step = max(nbytes["action_expert"] / a.bandwidth, sf / a.peak)
   return {"floor_prefill_ms": round(1e3 * floor_pre, 2),
@@ -180,6 +184,9 @@ def time_plan_only(a: Args, run, plan_c, obs_pair, row: dict) -> dict:
 def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | None) -> dict:
   overrides, layout, options = parse_variant(variant)
   vcfg, planner, one = build_variant(cfg, params, overrides, layout, a.steps, options)
+  if layout["batch"] > 1:
+    obs_pair = tuple(jax.tree.map(lambda x: jnp.repeat(x, layout["batch"], 0), o)
+                     for o in obs_pair)
   obs, obs2 = obs_pair
   w, key, n0 = planner.leaves, jax.random.key, jnp.int32(0)
   # The episode's instruction K/V, once, outside the timed calls.
@@ -187,6 +194,7 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
   plan_c, c_plan = aot(planner._plan, w, obs, ins, key(0), None, n0)
   run = plan_runner(planner, plan_c, w, ins)
   row = {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps, "variant": variant,
+         "batch": layout["batch"],
          **floors(a, vcfg, layout), "compile_plan_s": round(c_plan, 1)}
   if a.plan_only:
     return time_plan_only(a, run, plan_c, obs_pair, row)
@@ -276,11 +284,13 @@ def main(a: Args) -> list[dict]:
   for variant in a.variants:
     try:
       row = time_variant(a, cfg, params, obs_pair, variant, a.trace)
-      actions = row.pop("actions")  # same weights, observation and noise key in every variant
+      # Same weights, observation and noise key in every variant of the same batch size.
+      actions = row.pop("actions")
       if reference is None:
         reference = actions
-      row["actions_rel_err_vs_first"] = float(
-          np.linalg.norm(actions - reference) / max(np.linalg.norm(reference), 1e-12))
+      if actions.shape == reference.shape:
+        row["actions_rel_err_vs_first"] = float(
+            np.linalg.norm(actions - reference) / max(np.linalg.norm(reference), 1e-12))
     except Exception as err:  # one bad flag must not lose the other variants' numbers
       if len(a.variants) == 1:
         raise
