@@ -9,7 +9,7 @@ policy (`experiments.policies.ModelPolicy`, the closed-loop evaluation's) is sha
 compiled planner and encoders too, and every connection keeps its own latent history,
 instruction cache and RTC prefix. Connections are served in threads; plans that arrive
 together go to the device as one batched call (`experiments.batching`, up to `--max-batch`
-rows), so robots served at once wait little longer than one alone.
+episodes), so robots served at once wait little longer than one alone.
 
 Protocol (`wire.PROTOCOL`; frames are msgpack maps, arrays as openpi's `msgpack_numpy`, so an
 openpi `WebsocketClientPolicy` can talk to it; `experiments.remote_policy` is the client):
@@ -22,7 +22,7 @@ openpi `WebsocketClientPolicy` can talk to it; `experiments.remote_policy` is th
 - the reply: `actions` float32 [horizon, action_dim] in the robot's native action space,
   `episode_step` (the step the chunk starts at), `plan` (its index in the episode) and
   `server_timing` (`infer_ms`: the episode's start, if any, and the plan; `batch`: the
-  rows planned in the same device call; `queue_ms`, `device_ms`: waiting for the device,
+  episodes planned in the same device call; `queue_ms`, `device_ms`: waiting for the device,
   and its call);
 - a request the server cannot plan from gets a text frame naming the field, and the
   connection stays open; an internal error gets its traceback and closes the connection
