@@ -7,7 +7,9 @@
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 \
 #     --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
 #     --platform manylinux2014_x86_64 -d wheels tyro docstring-parser typeguard shtab \
-#     typing-inspection
+#     typing-inspection websockets
+# (websockets for SERVE=1: its C speedups do not load from a wheel on the path, its
+# pure-Python code does; msgpack comes with flax.)
 set -u
 export PYTHONPATH=.:$(ls wheels/*.whl 2>/dev/null | tr '\n' ':') PYTHONUNBUFFERED=1
 # A fresh checkout has no wheels/: say so before the device time goes on a failed import.
@@ -138,7 +140,7 @@ fi
 trace=(); (( ${TRACE:-1} )) && trace=(--trace /tmp/trace --keep_traces "$OUT")
 nmodes=${#proc_flags[@]}
 # Each process-wide flag gets MODE_S seconds over the first MODE_N variants, after the main run.
-reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-100} + 5 ))
+reserve=$(( ${DISPATCH:-1} * 90 + nmodes * ${MODE_S:-100} + ${SERVE:-0} * ${SERVE_S:-300} + 5 ))
 # BENCH_ARGS: more bench_infer arguments (a CPU smoke run of this script: "--preset tiny
 # --impl xla --steps 2"; a short call: "--plan_only", `plan` compiled and timed alone, about
 # half the time a variant, no trace).
@@ -155,4 +157,12 @@ done
 # DISPATCH=0 skips it (a short call).
 if (( ${DISPATCH:-1} )); then
   step 85 python -m experiments.bench_dispatch --out "$OUT/results.jsonl"
+fi
+# The served round trip at full size (SERVE=1, SERVE_S seconds, 300 by default: the model's
+# init, plan compiles for batches 1, 2, 4 and 8, then one robot and eight in lockstep, each
+# sending two 256 x 192 views, the canvas cells' size, so the server needs no OpenCV):
+# what a robot waits for, and what batching buys a fleet (experiments/bench_serve.py).
+if (( ${SERVE:-0} )); then
+  step ${SERVE_S:-300} python -m experiments.bench_serve --preset wam-5b-serve --height 256 \
+    --width 192 --calls 30 --clients 1 8 --max-batch 8 --out "$OUT/results.jsonl"
 fi

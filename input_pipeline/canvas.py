@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import cv2
 import numpy as np
 
 Rect = tuple[int, int, int, int]  # (top, left, height, width)
@@ -34,8 +33,12 @@ def letterbox(image: np.ndarray, height: int, width: int) -> np.ndarray:
   h, w = image.shape[:2]
   scale = min(height / h, width / w)
   nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
-  interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
-  resized = cv2.resize(image, (nw, nh), interpolation=interp)
+  if (nh, nw) == (h, w):  # already the cell's size: what cv2.resize would return, copied
+    resized = image
+  else:
+    import cv2  # here, so a server fed views at its canvas size runs without OpenCV
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    resized = cv2.resize(image, (nw, nh), interpolation=interp)
   out = np.zeros((height, width, 3), np.uint8)
   top, left = (height - nh) // 2, (width - nw) // 2
   out[top:top + nh, left:left + nw] = resized

@@ -165,3 +165,11 @@ def test_canvas_layouts_and_letterbox():
   assert np.all(out[:, 192:] == 0)                  # missing view is black
   rows = np.nonzero(out[:, :192, 0].max(1))[0]      # 400x100 in 192x256: 48 rows, centred
   assert rows.min() == 104 and rows.max() == 151
+  # A view already at its cell's size is placed as it is (no resize: OpenCV is not needed)
+  # and equals OpenCV's own resize at scale 1.
+  import cv2
+  img = np.random.default_rng(0).integers(0, 256, (256, 180, 3), np.uint8)
+  cell = canvas.letterbox(img, 256, 192)
+  np.testing.assert_array_equal(cell[:, 6:186], img)
+  np.testing.assert_array_equal(cell[:, 6:186], cv2.resize(img, (180, 256)))
+  assert not cell[:, :6].any() and not cell[:, 186:].any()

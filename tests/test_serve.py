@@ -243,10 +243,11 @@ def test_build_policy_picks_and_checks_the_embodiment(workdir):
 
 def test_round_trip_bench_separates_transport_from_the_plan():
   from experiments import bench_serve
-  r = bench_serve.main(bench_serve.Args(height=48, width=64, calls=4, warmup=1, flow_steps=2,
-                                        clients=2, max_batch=2, batch_wait_ms=200))
-  assert r["device"] == "cpu" and r["views"] == 2 and r["calls"] == 4
-  assert r["batch_mean"] == 2 and r["plans_per_s"] > 0
+  one, r = bench_serve.main(bench_serve.Args(height=48, width=64, calls=4, warmup=1,
+                                             flow_steps=2, clients=(1, 2), max_batch=2,
+                                             batch_wait_ms=200))
+  assert (one["clients"], one["batch_mean"], r["clients"], r["batch_mean"]) == (1, 1, 2, 2)
+  assert r["device"] == "cpu" and r["views"] == 2 and r["calls"] == 4 and r["plans_per_s"] > 0
   assert 2 * 48 * 64 * 3 < r["request_bytes"] < 2 * 48 * 64 * 3 + 1000
   assert 0 < r["infer_ms_p50"] < r["round_trip_ms_p50"]
   assert 0 < r["transport_ms_p50"] <= r["transport_ms_p99"]
