@@ -273,10 +273,17 @@ def random_heads(model: WorldActionModel) -> WorldActionModel:
   return model
 
 
+def untrained_bf16(cfg) -> tuple:
+  """(graphdef, params) of an untrained model with random heads, initialised on the device
+  and cast to bf16 (inference reads the weights once per call)."""
+  graphdef, params = nnx.split(nnx.jit(lambda: random_heads(WorldActionModel(
+      cfg, rngs=nnx.Rngs(0))))())
+  return graphdef, jax.tree.map(lambda p: p.astype(jnp.bfloat16), params)
+
+
 def main(a: Args) -> list[dict]:
   cfg = configs.get(a.preset, attention_kernel=a.kernel, attention_impl=a.impl, remat="none")
-  params = nnx.split(nnx.jit(lambda: random_heads(WorldActionModel(cfg, rngs=nnx.Rngs(0))))())[1]
-  params = jax.tree.map(lambda p: p.astype(jnp.bfloat16), params)
+  params = untrained_bf16(cfg)[1]
   obs_pair = tuple(
       jax.tree.map(jnp.asarray, full_context(observation(example_batch(cfg, 1, seed=s))))
       for s in (0, 1))

@@ -26,7 +26,6 @@ import queue
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import tyro
 from flax import nnx
@@ -71,12 +70,9 @@ def _policy(a: Args) -> tuple[ModelPolicy, dict]:
   emb = embodiments.get(a.embodiment)
   if a.preset == "tiny":
     model = WorldActionModel(configs.get("tiny"), rngs=nnx.Rngs(0))
-  else:  # initialised on the device, in bf16 as bench_infer times it
-    from experiments.bench_infer import random_heads
-    cfg = configs.get(a.preset)
-    graphdef, params = nnx.split(nnx.jit(lambda: random_heads(WorldActionModel(
-        cfg, rngs=nnx.Rngs(0))))())
-    model = nnx.merge(graphdef, jax.tree.map(lambda x: x.astype(jnp.bfloat16), params))
+  else:  # in bf16, as bench_infer times it
+    from experiments.bench_infer import untrained_bf16
+    model = nnx.merge(*untrained_bf16(configs.get(a.preset)))
   policy = ModelPolicy(model, _unit_stats(emb), emb.name, {k: k for k in emb.views},
                        flow_steps=a.flow_steps)
   return policy, serve.metadata(policy, None, f"untrained {a.preset}", a.max_batch)
