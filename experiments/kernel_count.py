@@ -45,7 +45,9 @@ class Args:
   preset: str = "wam-5b-serve"
   steps: int = 10
   target: str = "h100"  # a file in experiments/targets
-  variants: tuple[str, ...] = ("",)  # `bench_infer` variants (the serving layout always)
+  # `bench_infer` variants; always the serving layout and a cached instruction. `stage` is
+  # not counted (it adds only its copy program before `plan`).
+  variants: tuple[str, ...] = ("",)
   programs: tuple[str, ...] = ("prefill", "loop", "plan")  # `loop` alone: ~1/4 of the time
   out: str | None = None
 
@@ -128,19 +130,20 @@ def main(a: Args) -> list[dict]:
   mesh = gpu_mesh(a.target)
   on_gpu = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=jax.sharding.NamedSharding(
       mesh, jax.sharding.PartitionSpec()))
-  obs = jax.tree.map(on_gpu, observation(example_batch(cfg, 1, seed=0)))
   key = on_gpu(jax.eval_shape(lambda: jax.random.key(0)))
   n0 = on_gpu(jax.ShapeDtypeStruct((), jnp.int32))
   rows = []
   for variant in a.variants:
     overrides, layout, options = bench_infer.parse_variant(variant)
+    # `batch=B`: B episodes in one call (a batching server's), as `bench_infer` times it.
+    obs = jax.tree.map(on_gpu, observation(example_batch(cfg, layout["batch"], seed=0)))
     planner = abstract_planner(dataclasses.replace(cfg, **overrides), a.steps, options, layout)
     w = [on_gpu(x) for x in planner.leaves]
     ins = jax.tree.map(on_gpu, jax.eval_shape(planner._instruction, planner.leaves,
                                               obs["t5_embedding"]))
     cache = jax.tree.map(on_gpu, jax.eval_shape(planner._prefill, planner.leaves, obs, ins))
     row = {"bench": "kernel_count", "preset": a.preset, "target": a.target, "variant": variant,
-           "weight_buffers": len(w)}
+           "batch": layout["batch"], "weight_buffers": len(w)}
     for name, fn, args in (("prefill", planner._prefill, (w, obs, ins)),
                            ("loop", planner._sample, (w, cache, key, None, n0)),
                            ("plan", planner._plan, (w, obs, ins, key, None, n0))):
