@@ -10,6 +10,11 @@ so at most log2(max_batch) + 1 programs ever compile (all in `warm_up`: a batch 
 size then never waits on XLA), plans it in one `Planner.plan` and hands each caller its
 row. No request waits for a batch to fill: at low load every plan goes alone.
 
+The episodes' instruction K/V (189 MB an episode in bf16 at `wam-5b`: 30 layers of T5 keys
+and values) are joined apart from the rest, and the join is kept while the same episodes
+come in the same order, as lockstep clients send them: at 8 episodes, 1.5 GB not copied
+again on every call.
+
 A row's result does not depend on what else rides with it: noise keys and RTC prefixes are
 per row (`ModelPolicy.prepare`). Its bits may: XLA may tile another batch size's GEMMs
 otherwise (~2e-6 in fp32 on the CPU, `tests/test_batching.py`).
@@ -62,6 +67,7 @@ class PlanBatcher:
     # Host arrays and the episodes' device arrays (keys, instruction K/V) joined in one
     # dispatch: one program per padded size, since a batch always joins `size` requests.
     self._join = jax.jit(lambda parts: jax.tree.map(lambda *x: jnp.concatenate(x), *parts))
+    self._instructions: tuple = ()  # (the joined episodes' instruction dicts, their join)
     self._queue: queue.Queue = queue.Queue()
     self._worker = threading.Thread(target=self._serve, name="plan-batcher", daemon=True)
     self._worker.start()
@@ -80,7 +86,7 @@ class PlanBatcher:
     t0 = time.perf_counter()
     for size in self.sizes:
       self._run([_Request(request, Future(), t0)], size)
-    self.calls = self.rows = 0
+    self.calls, self.rows, self._instructions = 0, 0, ()
     return time.perf_counter() - t0
 
   def close(self) -> None:
@@ -131,10 +137,23 @@ class PlanBatcher:
     dropped: a valid input, unlike zeros, whose quaternions are degenerate)."""
     start = time.perf_counter()
     parts = [r.kwargs for r in group] + [group[0].kwargs] * (size - len(group))
-    kwargs = parts[0] if size == 1 else self._join(parts)
+    kwargs = parts[0] if size == 1 else dict(
+        self._join([{k: v for k, v in p.items() if k != "instruction"} for p in parts]),
+        instruction=self._joined_instruction([p["instruction"] for p in parts]))
     chunk = np.asarray(self.planner.plan(**kwargs))
     done = time.perf_counter()
     self.calls, self.rows = self.calls + 1, self.rows + len(group)
     for i, r in enumerate(group):
       timing = Timing(len(group), size, (start - r.queued) * 1e3, (done - start) * 1e3)
       r.future.set_result((chunk[i:i + 1], timing))
+
+  def _joined_instruction(self, instructions: list):
+    """The rows' instruction K/V as one batch: the last join if the rows are the same
+    episodes' in the same order (compared by identity: an episode keeps its dict)."""
+    if instructions[0] is None:
+      return None
+    last = self._instructions
+    if not last or len(last[0]) != len(instructions) or any(
+        a is not b for a, b in zip(last[0], instructions)):
+      self._instructions = (tuple(instructions), self._join(instructions))
+    return self._instructions[1]

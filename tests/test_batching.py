@@ -6,6 +6,7 @@ worker."""
 import copy
 import threading
 
+import jax
 import numpy as np
 import pytest
 from flax import nnx
@@ -102,10 +103,29 @@ def test_a_partial_batch_is_padded_and_rows_still_match(policy, observations):
     for t in threads:
       t.join(timeout=300)
     assert (batcher._join._cache_size(), policy.planner._plan._cache_size()) == compiled
-    assert compiled[0] == 2  # joins for sizes 2 and 4
+    assert compiled[0] == 4  # joins for sizes 2 and 4: instruction K/V, and the rest
   for (chunk, timing), a in zip(out, alone):
     assert (timing.batch, timing.padded_to) == (3, 4)
     np.testing.assert_allclose(chunk, a, atol=2e-5, rtol=0)
+
+
+def test_the_instruction_join_is_kept_while_the_episodes_are_the_same(policy, observations):
+  eps = _episodes(policy, 3)
+  ins = [ep.prepare([obs], 0)["instruction"] for ep, obs in zip(eps, observations)]
+  with PlanBatcher(policy.planner, max_batch=4) as batcher:
+    joined = batcher._joined_instruction(ins)
+    leaves = lambda tree: jax.tree.leaves(jax.tree.map(np.asarray, tree))
+    for rows, *parts in zip(leaves(joined), *map(leaves, ins)):  # per layer, k and v
+      np.testing.assert_array_equal(rows, np.concatenate(parts))
+    assert batcher._joined_instruction(list(ins)) is joined
+    assert batcher._joined_instruction(ins[::-1]) is not joined  # another order: joined anew
+    eps[0].start([TASKS[4]], [99])  # a new episode on that connection: a new instruction
+    fresh = batcher._joined_instruction([eps[0].prepare([observations[0]], 0)["instruction"]]
+                                        + ins[1:])
+    assert fresh is not joined
+    first, now = leaves(joined)[0], leaves(fresh)[0]
+    assert not np.array_equal(now[:1], first[:1])
+    np.testing.assert_array_equal(now[1:], first[1:])
 
 
 def test_a_lone_plan_is_the_unbatched_plan_bit_for_bit(policy, observations):
