@@ -64,8 +64,9 @@ class PlanBatcher:
     self.planner, self.max_batch, self.wait_s = planner, max_batch, wait_ms / 1e3
     self.sizes = sorted({min(2 ** i, max_batch) for i in range(max_batch.bit_length() + 1)})
     self.calls = self.rows = 0  # device calls made, requests planned (padding excluded)
-    # Host arrays and the episodes' device arrays (keys, instruction K/V) joined in one
-    # dispatch: one program per padded size, since a batch always joins `size` requests.
+    # Host arrays and the episodes' keys joined in one dispatch, their instruction K/V in
+    # another (kept, `_joined_instruction`): two programs per padded size, since a batch
+    # always joins `size` requests.
     self._join = jax.jit(lambda parts: jax.tree.map(lambda *x: jnp.concatenate(x), *parts))
     self._instructions: tuple = ()  # (the joined episodes' instruction dicts, their join)
     self._queue: queue.Queue = queue.Queue()

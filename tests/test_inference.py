@@ -71,4 +71,5 @@ def test_unrolled_inference_passes_match_the_scan(tiny_cfg, tiny_model, tiny_bat
   obs = observation(tiny_batch)
   a = inference.sample_actions(tiny_model, inference.prefill(tiny_model, obs), jax.random.key(3), 4)
   b = inference.sample_actions(unrolled, inference.prefill(unrolled, obs), jax.random.key(3), 4)
-  np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+  # fp32 sums in another order: 1.2e-6 on one host's CPU (a wrong unroll is off by ~0.1).
+  np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
