@@ -22,7 +22,7 @@ def save_params(model: WorldActionModel, path: str) -> str:
   serving.refuse(model, "checkpointed")
   path = os.path.abspath(path)
   with ocp.StandardCheckpointer() as ckpt:
-    ckpt.save(path, nnx.state(model, nnx.Param).to_pure_dict())
+    ckpt.save(path, nnx.to_pure_dict(nnx.state(model, nnx.Param)))
   return path
 
 
@@ -30,7 +30,7 @@ def restore_model(cfg: ModelConfig, path: str) -> WorldActionModel:
   """A model of `cfg` with parameters restored from `path` (shapes checked by orbax)."""
   abstract = nnx.eval_shape(lambda: WorldActionModel(cfg, rngs=nnx.Rngs(0)))
   graphdef, state = nnx.split(abstract, nnx.Param)
-  target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state.to_pure_dict())
+  target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), nnx.to_pure_dict(state))
   with ocp.StandardCheckpointer() as ckpt:
     values = ckpt.restore(os.path.abspath(path), target)
   nnx.replace_by_pure_dict(state, values)

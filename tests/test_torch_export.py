@@ -25,7 +25,7 @@ def exported(tiny_cfg, tmp_path_factory):
 
 
 def _t(x):
-  return torch.from_numpy(np.asarray(x))
+  return torch.from_numpy(np.array(x))  # a writable copy: jax arrays view read-only
 
 
 def test_training_forward_matches(exported, tiny_batch):

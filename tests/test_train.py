@@ -42,7 +42,7 @@ def test_clipping_bounds_the_update():
                                                 weight_decay=0.0))
   params = {"w": jnp.ones((8, 8))}
   clipped = optax.clip_by_global_norm(1.0).update({"w": 1e6 * jnp.ones((8, 8))}, None)[0]
-  np.testing.assert_allclose(optax.global_norm(clipped), 1.0, rtol=1e-5)
+  np.testing.assert_allclose(optax.tree.norm(clipped), 1.0, rtol=1e-5)
   state = tx.init(params)
   upd, _ = tx.update({"w": 1e6 * jnp.ones((8, 8))}, state, params)
   assert np.isfinite(np.asarray(upd["w"])).all()

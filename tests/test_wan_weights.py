@@ -120,8 +120,8 @@ def test_export_round_trips_and_loads_strictly_into_diffusers(tiny_cfg):
   model = WorldActionModel(tiny_cfg, rngs=nnx.Rngs(3))
   sd = wan_weights.export_video_expert(model, "diffusers")
   ref = diffusers_model(tiny_cfg, seed=1)
-  missing, unexpected = ref.load_state_dict({k: torch.from_numpy(v) for k, v in sd.items()},
-                                            strict=True)
+  missing, unexpected = ref.load_state_dict(
+      {k: torch.from_numpy(v.copy()) for k, v in sd.items()}, strict=True)  # writable copies
   assert not missing and not unexpected
   back = wan_weights.load_video_expert(WorldActionModel(tiny_cfg, rngs=nnx.Rngs(4)), sd)
   a = nnx.state(model.blocks.video, nnx.Param)
