@@ -52,7 +52,11 @@ def torch_shapes(model) -> dict[str, tuple[int, ...]]:
 
 
 def torch_state_dict(model) -> dict[str, np.ndarray]:
-  """The PyTorch reference's state dict for `model` (stacked blocks split per layer)."""
+  """The PyTorch reference's state dict for `model` (stacked blocks split per layer).
+
+  As in `wan_weights.export_video_expert`, untransposed float32 arrays are read-only views
+  of the model's buffers: copy them before `torch.from_numpy`.
+  """
   out = {}
   for key, t, var, layer in _torch_entries(model):
     w = np.asarray(var.get_value(), np.float32)

@@ -136,7 +136,11 @@ def load_video_expert(model, source: Mapping[str, np.ndarray], naming: str | Non
 
 
 def export_video_expert(model, naming: str = "diffusers") -> dict[str, np.ndarray]:
-  """The video expert as a PyTorch-layout state dict in either naming (float32 numpy)."""
+  """The video expert as a PyTorch-layout state dict in either naming (float32 numpy).
+
+  Arrays whose layout and dtype need no change are read-only views of the model's buffers
+  (no second copy of the weights): copy them before `torch.from_numpy`.
+  """
   cfg = model.config
   state = nnx.state(model, nnx.Param)
   out = {}
