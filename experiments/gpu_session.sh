@@ -32,27 +32,20 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
 # The card's XLA target description, for deviceless kernel counts (experiments/targets/).
 python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
-# Variants are the script's arguments. By default, in order of what they can decide (session
-# 8, H100: XLA loop plan 35.5 ms; Pallas with key splits 6,11 34.7, ~5 ms of each not kernel
-# time; a call fits about three): every untimed kernel change at once (the splits merged by
-# a Pallas kernel, the residual adds fused into the norms: 612 -> 494 kernels a step,
-# deviceless; self-attention's own keys in a program of their own); the same with the FFN's
-# GELU inside its GEMM (464 a step, deviceless); and with the q/k norms in the attention
-# kernel (404); the same with staged inputs (kept buffers: no graph re-recorded for moved
-# inputs); the Pallas loop with splits alone (session 8's
-# best; its rotation now pairs split and joined in registers); the same traced with graphs
-# on (what the host runs in the ~4 ms stall after each program's first kernels); merge and
-# fusion without the own split, then the merge alone (552); without command buffers (what
-# graphs save or cost); with cuBLASLt (its epilogue can take the GELU after the prefill's
-# cuBLAS FFN GEMM: 29 kernels, 0.26 ms in session 8); the XLA loop last (the baseline on
-# this card). Contexts are full length (the Pallas cross-attention's worst case).
+# Variants are the script's arguments. By default, in order of what they can decide. Session
+# 28 (H200, plan only): the Pallas loop with key splits 6,11 (`P`) took 30.2-32.1 ms over
+# three calls; every kernel-count cut built on it since session 9 was slower (the merge
+# kernel +2.3 ms; merge, fused residuals and own split +3.7; with the GELU and norm kernels
+# +5.6), and neither the fixed temp allocation nor staged inputs helped. So: `P` and the XLA
+# loop (`B`, the `wam-5b-serve` preset's) on the same card; `P` with the merge kernel (traced:
+# is it kernel time or gaps?); `P` without command buffers (what graphs save or cost); with
+# cuBLASLt (its epilogue can take the GELU after the prefill's cuBLAS FFN GEMM). Contexts are
+# full length (the Pallas cross-attention's worst case).
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  N="$P merge=1 fused=1 own=1"
-  set -- "$N" "$N gelu=1" "$N gelu=1 norm=1" "$N stage=1" "$P" \
-    "$P xla_enable_command_buffers_during_profiling=true" "$P merge=1 fused=1" "$P merge=1" \
-    "$P xla_gpu_enable_command_buffer=" "$N xla_gpu_enable_cublaslt=true" "$B"
+  set -- "$P" "$B" "$P merge=1" "$P xla_gpu_enable_command_buffer=" \
+    "$P xla_gpu_enable_cublaslt=true"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations

@@ -76,25 +76,27 @@ class ModelConfig:
   # The Pallas kernel's key splits (self-attention's cached prefix, cross-attention's
   # context) and largest key tile: at batch 1 a (head) program per SM leaves most of an
   # H100's 132 idle (24 self, 8 cross heads); splits are merged in XLA (2 fusions) or, with
-  # `decode_merge_kernel`, in one more Pallas kernel (not yet timed on a GPU).
+  # `decode_merge_kernel`, in one more Pallas kernel (H200, session 28: `plan` 2.3 ms slower).
   decode_splits: tuple[int, int] = (1, 1)
   decode_max_block: int = 64
   decode_merge_kernel: bool = False
   # Self-attention's own keys (the step's 32 rows) in a program of their own instead of the
-  # last split's second task: the kernel's latency is one key block's (not yet timed).
+  # last split's second task: the kernel's latency is one key block's (H200: -0.5 to +2 ms,
+  # within the run-to-run spread).
   decode_own_split: bool = False
   # The action loop's residual adds and the norms after them as one Pallas kernel each
   # (`wam_jax.residual_norm`), the projections before them as split-K GEMMs with these
   # splits (o-projection, cross-attention output, FFN out): 2 kernels per layer and step
-  # fewer (deviceless; not yet timed on a GPU).
+  # fewer (deviceless), yet no faster (H200: +0.1 to +1 ms).
   action_fused_residual: bool = False
   action_residual_splits: tuple[int, int, int] = (8, 8, 16)
   # With `action_fused_residual`: the FFN up-projection and its GELU as one Pallas kernel
-  # (`wam_jax.row_gemm`), 1 kernel per layer and step fewer (deviceless; not yet timed).
+  # (`wam_jax.row_gemm`), 1 kernel per layer and step fewer (deviceless; H200: +-0.3 ms).
   action_gelu_kernel: bool = False
   # With `action_fused_residual` and the Pallas loop: the q|k|v and cross-attention q
   # projections as Pallas GEMMs that leave their RMSNorms to the attention kernel
-  # (`row_gemm.norm_gemm`), 2 kernels per layer and step fewer (deviceless; not yet timed).
+  # (`row_gemm.norm_gemm`), 2 kernels per layer and step fewer (deviceless; H200: +0.7 to
+  # +1.6 ms). So fewer kernels alone does not pay: all five stay off by default.
   action_norm_kernel: bool = False
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
@@ -251,7 +253,9 @@ def _wam_5b_serve() -> ModelConfig:
   H100 bf16, batch 1: `Planner.plan` (prefill + 10 steps, one call) 35.5 ms, separate
   prefill and loop calls 39.3 ms (the training layout rolled: 71.8 ms), with ~20 s of compile
   per program. `action_attention_impl="pallas", decode_splits=(6, 11)` measured 34.7 ms on a
-  mostly short VLM context; the XLA loop's time does not depend on it. Same parameters."""
+  mostly short VLM context; the XLA loop's time does not depend on it. On an H200 (session
+  28) that Pallas loop took 30.2-32.1 ms with full-length contexts; the XLA loop was not
+  timed on that card. Same parameters."""
   return dataclasses.replace(_wam_5b(), name="wam-5b-serve", action_attention_impl="xla")
 
 

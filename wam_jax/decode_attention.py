@@ -11,7 +11,7 @@ when `k_splits` > 1, splits of the first key set (later sets go to the last spli
 `own_split` to a program each) merged in XLA (H100, session 8: 6 splits of the
 self-attention's 384 cached keys took it from 25 to 10 us a call, with the rotation then done
 by strided loads) or by a second kernel (`merge`: one launch instead of XLA's two, 60 fewer
-kernels per action step at 30 layers; not yet timed).
+kernels per action step at 30 layers, yet `plan` 2.3 ms slower on an H200, session 28).
 
 The keys may come as two sets read where they lie — the cached prefix and the step's own
 rows — so the action loop writes no K/V into a joint buffer (2 kernels per layer and step);

@@ -83,7 +83,7 @@ class Planner:
   buffers it keeps and donates back each call, so every program input keeps its device
   address from call to call. XLA re-records a CUDA graph whenever an allocation it reads
   moved (`CommandBufferThunk`); fresh input buffers each call would re-record the graphs
-  that read them. One more small program per call (not yet timed on a GPU).
+  that read them. One more small program per call; no faster (H200, session 28: +1.3 ms).
   """
 
   def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,

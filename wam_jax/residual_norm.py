@@ -10,7 +10,8 @@ kernel sums the splits, adds bias and gated residual, and writes both the new st
 norm: `y = x + g * (sum_j P_j + b)`, `h = LN(y) * a + c`. Three such kernels replace five
 fusions per layer: after the o-projection (norm3, affine), after the cross-attention (adaLN
 2), and after the FFN, where the next layer's adaLN 1 is the norm (the caller carries the
-FFN's partials into the next layer).
+FFN's partials into the next layer). Timed at last (H200, session 28): `plan` no faster
+(+0.1 to +1 ms), so `action_fused_residual` stays off by default.
 
 Letters: J splits, M rows (batch x tokens), D width, I a GEMM's input width.
 """

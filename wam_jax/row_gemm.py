@@ -14,6 +14,9 @@ whole input width with pipelined loads, and the epilogue runs before the one sto
   to the attention kernel that reads q and k anyway (`decode_attention.RowNorm`), which
   sums the tiles' partial sums: [planes, tiles, rows], a few KB.
 
+Timed (H200, session 28, per `plan` of 10 steps): `gelu_gemm` within +-0.3 ms, `norm_gemm`
++0.7 to +1.6 ms; both stay off by default.
+
 Inference only (no backward). Letters: M rows (batch x tokens), I input width, N output
 width, G planes (q|k|v: 3), P tiles per plane (padded to a power of two), D a plane's width.
 """
