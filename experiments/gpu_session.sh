@@ -34,9 +34,9 @@ python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
 # Variants are the script's arguments. By default, in order of what they can decide. Session
 # 28 (H200, plan only): the Pallas loop with key splits 6,11 (`P`) took 30.2-32.1 ms over
-# three calls; every kernel-count cut built on it since session 9 was slower (the merge
-# kernel +2.3 ms; merge, fused residuals and own split +3.7; with the GELU and norm kernels
-# +5.6), and neither the fixed temp allocation nor staged inputs helped. So: `P` and the XLA
+# three calls; none of the kernel-count cuts built on it since session 9 was faster (the
+# merge kernel +2.3 ms; merge, fused residuals and own split +3.7; with the GELU and norm
+# kernels +5.6), and neither the fixed temp allocation nor staged inputs helped. So: `P` and the XLA
 # loop (`B`, the `wam-5b-serve` preset's) on the same card; `P` with the merge kernel (traced:
 # is it kernel time or gaps?); `P` without command buffers (what graphs save or cost); with
 # cuBLASLt (its epilogue can take the GELU after the prefill's cuBLAS FFN GEMM). Contexts are
