@@ -10,7 +10,8 @@ variant is compiled and timed against the same weights. A variant is space-separ
 layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
 `instruction` (prefill with the episode's cached instruction K/V), `batch` (B copies of the
 observation: what a batching server's call of B episodes costs), `stage` (`plan` on
-inputs staged into kept buffers: `Planner(stage_inputs=True)`), `loop_impl` (the config's
+inputs staged into kept buffers: `Planner(stage_inputs=True)`), `pack` (small weights
+packed per dtype: `Planner(pack_weights=...)`, `norms` or `small`), `loop_impl` (the config's
 `action_attention_impl`: `xla`, `cudnn` or `pallas`), `impl` / `kernel` (`attention_impl` / `attention_kernel`, e.g.
 `impl=xla kernel=dense` for the prefill), or an `xla_*` compiler option for that compile. Reports
 p50/p99 over `--calls` timed calls after warm-up, each blocked on, next to its floors: weight
@@ -64,15 +65,16 @@ def pct(xs, q):
   return round(1e3 * float(np.percentile(xs, q)), 2)
 
 
-VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage", "batch",
-                "loop_impl", "impl", "kernel", "splits", "max_block", "merge", "own", "fused",
+VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage", "pack",
+                "batch", "loop_impl", "impl", "kernel", "splits", "max_block", "merge", "own", "fused",
                 "gelu", "norm", "rsplits", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
   """"serve=1 unroll=30 xla_flag=v" -> (config overrides, layout options, compiler options)."""
   overrides, layout, options = {}, {"serve": False, "fuse": True, "unstack": True,
-                                    "instruction": False, "stage": False, "batch": 1}, {}
+                                    "instruction": False, "stage": False, "pack": "none",
+                                    "batch": 1}, {}
   for item in text.split():
     key, _, value = item.partition("=")
     if key.startswith("xla_"):
@@ -83,6 +85,8 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["flow_unroll"] = bool(int(value))
     elif key in ("serve", "fuse", "unstack", "instruction", "stage"):
       layout[key] = bool(int(value))
+    elif key == "pack":  # `Planner(pack_weights=...)`: none, norms or small
+      layout[key] = value
     elif key == "batch":
       layout[key] = int(value)
     elif key == "loop_impl":
@@ -120,7 +124,7 @@ def build_variant(cfg, params, overrides: dict, layout: dict, steps: int, option
   if layout["serve"]:
     model = serving.prepare(model, fuse=layout["fuse"], unstack=layout["unstack"])
   make = lambda n: inference.Planner(model, n, prepare=False, compiler_options=options or None,
-                                     stage_inputs=layout["stage"])
+                                     stage_inputs=layout["stage"], pack_weights=layout["pack"])
   return vcfg, make(steps), make(1)
 
 

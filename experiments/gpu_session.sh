@@ -40,7 +40,7 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # three calls; none of the kernel-count cuts built on it since session 9 was faster (the
 # merge kernel +2.3 ms; merge, fused residuals and own split +3.7; with the GELU and norm
 # kernels +5.6), and neither the fixed temp allocation nor staged inputs helped. So: `P` and
-# the XLA loop (`B`, the `wam-5b-serve` preset's) on the same card; `P` traced with its
+# the XLA loop (`B`, `wam-5b-serve` before session 30) on the same card; `P` traced with its
 # graphs on (the profiler otherwise runs them op by op: does a call update its graphs, and
 # what does the host do in the ~5 ms a call that is not kernel time?); `P` without command
 # buffers (what graphs save or cost); `P` with the merge kernel (traced: kernel time or
@@ -112,7 +112,9 @@ cb_summary() {
         sub(/\].*/, "", parts[i]); kinds[parts[i]]++ } }
     # The first few lines as logged, to check the parse against the wording of this XLA.
     /Update|changed address/ && raw++ < 4 { print "  raw: " substr($0, 1, 240) }
-    /^\{.*"variant"/ { match($0, /"variant": "[^"]*"/); v = substr($0, RSTART + 12, RLENGTH - 13)
+    # Unanchored: a result line is ~22 KB, past what a pipe writes atomically, and XLA stderr
+    # shares the pipe, so a log line may land in front of it (session 30 lost one so).
+    /\{("[a-z_]+": .*)?"variant": "/ { match($0, /"variant": "[^"]*"/); v = substr($0, RSTART + 12, RLENGTH - 13)
       line = ""
       for (i = 1; i <= 4; i++)
         if (match($0, "\"" keys[i] "\": [^,}]*")) line = line " " substr($0, RSTART, RLENGTH)

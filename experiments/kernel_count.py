@@ -11,7 +11,7 @@ description (`experiments/targets/*.txtpb`, an H100's by default) and emits the 
 optimized HLO a device compile would, except that without a device nothing is autotuned
 (GEMM tilings come from heuristics) and cuDNN is absent (its attention calls fall back to
 XLA's, as `attention.sdpa` does for shapes cuDNN rejects; the action loop of `wam-5b-serve`
-uses XLA's anyway). Counted per program: each launch-producing instruction
+runs the Pallas kernel, which compiles here). Counted per program: each launch-producing instruction
 (fusion, custom call, copy, ...) of the entry computation and of every loop body, by family.
 """
 
@@ -113,7 +113,7 @@ def count_program(compiled, top: int = 40) -> dict:
 def abstract_planner(cfg, steps: int, options: dict, layout: dict | None = None
                      ) -> inference.Planner:
   """The serving Planner over abstract bf16 weights (as `bench_infer` builds them; `layout`:
-  its `fuse` / `unstack` options)."""
+  its `fuse` / `unstack` / `pack` options)."""
   layout = layout or {}
   def build():
     model = WorldActionModel(cfg, rngs=nnx.Rngs(0))
@@ -122,7 +122,7 @@ def abstract_planner(cfg, steps: int, options: dict, layout: dict | None = None
                                                              state)),
                            fuse=layout.get("fuse", True), unstack=layout.get("unstack", True))
   return inference.Planner(nnx.eval_shape(build), steps, prepare=False,
-                           compiler_options=options or None)
+                           compiler_options=options or None, pack_weights=layout.get("pack", "none"))
 
 
 def main(a: Args) -> list[dict]:

@@ -52,7 +52,8 @@ def test_presets_are_frozen_and_validated():
 
 def test_serving_preset_only_changes_execution():
   base, serve = configs.get("wam-5b"), configs.get("wam-5b-serve")
-  assert serve.action_attention_impl == "xla"
-  same = lambda c: dataclasses.replace(c, name="x", action_attention_impl=None)
+  assert (serve.action_attention_impl, serve.decode_splits) == ("pallas", (6, 11))
+  same = lambda c: dataclasses.replace(c, name="x", action_attention_impl=None,
+                                       decode_splits=(1, 1))
   assert same(serve) == same(base)                # parameters and layout identical
   assert count_params(serve) == count_params(base)

@@ -246,17 +246,20 @@ def _wam_5b() -> ModelConfig:
 
 def _wam_5b_serve() -> ModelConfig:
   """wam-5b for latency, to run through `inference.Planner` (the serving layout: per-layer,
-  fused bf16 weights, so no unrolling is needed): XLA's attention in the action loop.
+  fused bf16 weights, so no unrolling is needed): the Pallas decode kernel in the action
+  loop, its keys split 6 ways in self-attention and 11 in cross-attention.
 
       planner = inference.Planner(WorldActionModel(configs.get("wam-5b-serve"), rngs=...))
 
-  H100 bf16, batch 1: `Planner.plan` (prefill + 10 steps, one call) 35.5 ms, separate
-  prefill and loop calls 39.3 ms (the training layout rolled: 71.8 ms), with ~20 s of compile
-  per program. `action_attention_impl="pallas", decode_splits=(6, 11)` measured 34.7 ms on a
-  mostly short VLM context; the XLA loop's time does not depend on it. On an H200 (session
-  28) that Pallas loop took 30.2-32.1 ms with full-length contexts; the XLA loop was not
-  timed on that card. Same parameters."""
-  return dataclasses.replace(_wam_5b(), name="wam-5b-serve", action_attention_impl="xla")
+  H200 bf16, batch 1, full-length contexts, one process (session 30): `Planner.plan`
+  (prefill + 10 steps, one call) 32.4 ms, the loop alone 27.5 ms; with XLA's attention in
+  the loop (`action_attention_impl="xla"`, this preset before) 34.2 and 29.7 ms. H100
+  (session 8): 34.7 against 35.5 ms; separate prefill and loop calls 39.3 ms, the training
+  layout rolled 71.8 ms; ~20 s of compile per program. Off CUDA the kernel runs
+  interpreted (a CPU test's speed): serve there with `action_attention_impl="xla"`. Same
+  parameters as wam-5b."""
+  return dataclasses.replace(_wam_5b(), name="wam-5b-serve", action_attention_impl="pallas",
+                             decode_splits=(6, 11))
 
 
 def _tiny() -> ModelConfig:

@@ -23,6 +23,7 @@ from flax import nnx
 
 from wam_jax import serving
 from wam_jax.model import WorldActionModel
+from wam_jax.weight_pack import WeightPack
 
 
 def prefill_fn(graphdef, params, observation: Mapping[str, jax.Array],
@@ -84,15 +85,34 @@ class Planner:
   address from call to call. XLA re-records a CUDA graph whenever an allocation it reads
   moved (`CommandBufferThunk`); fresh input buffers each call would re-record the graphs
   that read them. One more small program per call; no faster (H200, session 28: +1.3 ms).
+
+  `pack_weights`: the weights of up to 64 Ki elements travel as one buffer per dtype
+  (`weight_pack`), for the runtime's host time per argument and call. "norms" packs the
+  norm scales and modulation tables, "small" the biases too. Where XLA cannot fuse a slice
+  into its reader (a GEMM's bias, a Pallas kernel's scale) it becomes a kernel of its own:
+  `wam-5b-serve` (XLA loop), deviceless H100, passes 989 buffers for +208 kernels a `plan`
+  with "norms", 463 for +403 with "small". Not yet timed on a GPU, so off by default.
   """
 
   def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,
-               compiler_options: Mapping[str, object] | None = None, stage_inputs: bool = False):
+               compiler_options: Mapping[str, object] | None = None, stage_inputs: bool = False,
+               pack_weights: str = "none"):
     if prepare and not serving.is_prepared(model):
       model = serving.prepare(model)
     graphdef, params = nnx.split(model)
     self.leaves, treedef = jax.tree.flatten(params)
     merged = lambda leaves: jax.tree.unflatten(treedef, leaves)
+    if pack_weights not in ("none", "norms", "small"):
+      raise ValueError(f"pack_weights={pack_weights!r}: expected 'none', 'norms' or 'small'")
+    if pack_weights != "none":
+      paths = [path for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
+      keep = [pack_weights == "norms" and _last_key(p) == "bias" for p in paths]
+      packing = WeightPack.plan(self.leaves, keep=keep)
+      if all(isinstance(x, jax.Array) for x in self.leaves):
+        self.leaves = jax.jit(packing.pack)(self.leaves)
+      else:  # abstract weights (deviceless compiles)
+        self.leaves = jax.eval_shape(packing.pack, self.leaves)
+      merged = lambda buffers: jax.tree.unflatten(treedef, packing.unpack(buffers))
     jit = functools.partial(jax.jit, compiler_options=compiler_options)
     self._instruction = jit(lambda w, t5: instruction_fn(graphdef, merged(w), t5))
     self._prefill = jit(lambda w, o, i: prefill_fn(graphdef, merged(w), o, i))
@@ -144,6 +164,11 @@ def _copy_into(old, new):
   """`new` (same shapes and dtypes, `Planner.stage` checked) written over `old` (donated):
   the result lives in old's buffers."""
   return jax.tree.map(lambda o, n: jax.lax.dynamic_update_slice(o, n, (0,) * o.ndim), old, new)
+
+
+def _last_key(path) -> str:
+  """The weight's own name in its module (a state path ends in the Variable's `.value`)."""
+  return str([k.key for k in path if isinstance(k, jax.tree_util.DictKey)][-1])
 
 
 def _maybe_dict(x):

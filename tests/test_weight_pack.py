@@ -1,0 +1,50 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import rel_err
+from wam_jax import inference
+from wam_jax.batch import observation
+from wam_jax.weight_pack import ALIGN, WeightPack
+
+
+def test_small_weights_pack_per_dtype_and_slice_back_exactly():
+  """Big leaves stay whole and in order; small ones share one aligned buffer per dtype, and
+  the program's slices give back every value bit for bit."""
+  keys = jax.random.split(jax.random.key(0), 5)
+  leaves = [jax.random.normal(keys[0], (3,)),
+            jax.random.normal(keys[1], (5, 7)).astype(jnp.bfloat16),
+            jax.random.normal(keys[2], (300, 300)),  # 90,000 elements: over the limit
+            jnp.arange(2, dtype=jnp.int32),
+            jax.random.normal(keys[3], (1, 6, 11))]
+  packing = WeightPack.plan(leaves)
+  assert packing.num_buffers == 4  # the big leaf, then f32, bf16 and int32 packs
+  assert packing.slots[2].buffer == 0 and packing.slots[2].offset is None
+  assert [s.offset for s in packing.slots if s.offset is not None] == [0, 0, 0, ALIGN]
+  packed = jax.jit(packing.pack)(leaves)
+  assert [p.shape for p in packed] == [(300, 300), (3 * ALIGN,), (ALIGN,), (ALIGN,)]  # 3, 66
+  back = jax.jit(packing.unpack)(packed)
+  for got, want in zip(back, leaves, strict=True):
+    assert got.dtype == want.dtype
+    np.testing.assert_array_equal(got, want)
+  with pytest.raises(ValueError, match="expected 4 packed buffers, got 3"):
+    packing.unpack(packed[:3])
+
+
+def test_packed_planner_passes_fewer_buffers_and_plans_the_same(tiny_model, tiny_batch):
+  obs = observation(tiny_batch)
+  plain = inference.Planner(tiny_model, num_steps=3)
+  packed = inference.Planner(tiny_model, num_steps=3, pack_weights="small")
+  assert len(packed.leaves) < len(plain.leaves) // 10  # tiny widths: every weight is small
+  norms = inference.Planner(tiny_model, num_steps=3, pack_weights="norms")
+  assert len(packed.leaves) < len(norms.leaves) < len(plain.leaves)
+  np.testing.assert_array_equal(norms.plan(obs, jax.random.key(1)), packed.plan(obs, jax.random.key(1)))
+  with pytest.raises(ValueError, match="pack_weights='all'"):
+    inference.Planner(tiny_model, num_steps=3, pack_weights="all")
+  ins = plain.instruction(obs["t5_embedding"])
+  want = plain.plan(obs, jax.random.key(1), ins)
+  got = packed.plan(obs, jax.random.key(1), packed.instruction(obs["t5_embedding"]))
+  assert rel_err(got, want) < 1e-6
+  moved = packed.plan(dict(obs, state=obs["state"] + 1), jax.random.key(1), ins)
+  assert rel_err(moved, got) > 1e-3

@@ -1,0 +1,85 @@
+"""A call's small weights packed into one buffer per dtype, sliced back inside the program.
+
+Every array argument of a device call costs the runtime host time on every call, before the
+first kernel starts (per buffer: signature, sharding and layout checks, a usage hold and its
+events). The serving layout passes 1,299 weight buffers, ~900 of them biases, norm scales and
+modulation tables of a few KB: their count, not their bytes, is the cost. `WeightPack` keeps
+every weight over `max_size` elements as its own buffer (GEMM operands read in place), and
+any the caller marks, and concatenates the rest, per dtype, into one flat buffer; the
+program slices them back out at static, 64-element-aligned offsets. XLA fuses such a slice
+into an elementwise kernel that reads it, but not into a GEMM or a custom call, and hoists
+the loop's out of the loop: there each becomes a slice kernel of its own (deviceless H100
+compile of `wam-5b-serve` with the XLA loop: +403 kernels a `plan` with every small weight
+packed, 392 of them biases; +208 with the biases kept whole).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ALIGN = 64  # elements: a slice's start stays 128-byte aligned in bf16
+
+
+@dataclasses.dataclass(frozen=True)
+class _Slot:
+  buffer: int  # index into the packed list
+  offset: int | None  # None: the weight is the whole buffer
+  shape: tuple[int, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class WeightPack:
+  """Where each of a flat weight list's leaves lives in the packed list."""
+  slots: tuple[_Slot, ...]
+  num_buffers: int
+
+  @classmethod
+  def plan(cls, leaves: Sequence, max_size: int = 1 << 16,
+           keep: Sequence[bool] | None = None) -> WeightPack:
+    """Leaves over `max_size` elements or marked in `keep` stay whole, in order; the rest go
+    to one buffer per dtype (in first-seen order), after them."""
+    keep = [False] * len(leaves) if keep is None else list(keep)
+    packed = [not k and _size(x) <= max_size for x, k in zip(leaves, keep, strict=True)]
+    whole = [i for i, p in enumerate(packed) if not p]
+    dtypes = list(dict.fromkeys(jnp.dtype(x.dtype) for x, p in zip(leaves, packed) if p))
+    slots, fill = [None] * len(leaves), dict.fromkeys(dtypes, 0)
+    for j, i in enumerate(whole):
+      slots[i] = _Slot(j, None, tuple(leaves[i].shape))
+    for i, x in enumerate(leaves):
+      if packed[i]:
+        dtype = jnp.dtype(x.dtype)
+        slots[i] = _Slot(len(whole) + dtypes.index(dtype), fill[dtype], tuple(x.shape))
+        fill[dtype] += -(-_size(x) // ALIGN) * ALIGN
+    return cls(tuple(slots), len(whole) + len(dtypes))
+
+  def pack(self, leaves: Sequence[jax.Array]) -> list[jax.Array]:
+    """The packed list (a jitted function: inside it, or on abstract leaves via eval_shape)."""
+    out: list = [None] * self.num_buffers
+    parts: dict[int, list] = {}
+    for slot, x in zip(self.slots, leaves, strict=True):
+      if slot.offset is None:
+        out[slot.buffer] = x
+      else:
+        flat = jnp.ravel(x)
+        pad = -(-flat.size // ALIGN) * ALIGN - flat.size
+        parts.setdefault(slot.buffer, []).append(jnp.pad(flat, (0, pad)) if pad else flat)
+    for b, chunks in parts.items():
+      out[b] = jnp.concatenate(chunks)
+    return out
+
+  def unpack(self, buffers: Sequence[jax.Array]) -> list[jax.Array]:
+    """The original leaves, in order (inside the program: static slices of the packs)."""
+    if len(buffers) != self.num_buffers:
+      raise ValueError(f"expected {self.num_buffers} packed buffers, got {len(buffers)}")
+    return [buffers[s.buffer] if s.offset is None else
+            jax.lax.slice_in_dim(buffers[s.buffer], s.offset, s.offset + _size(s)).reshape(s.shape)
+            for s in self.slots]
+
+
+def _size(x) -> int:
+  return int(np.prod(x.shape, dtype=np.int64))
