@@ -2,8 +2,9 @@
 # One device call's worth of GPU benchmarks, most important first; each step starts only if
 # its time budget still fits inside the call. Results: $OUT/results.jsonl (one line a result,
 # each with its bench's fields), logs: $OUT/session.log. With no settings it runs the default
-# variants below, traced, with XLA's graph log summed per variant; the optional probes
-# (VLOG, THUNKS, DECODE, GELU, DISPATCH, SEPARATE, MAX_MODES, SERVE) are off unless set.
+# variants below, traced, then `bench_dispatch`; the optional probes
+# (VLOG, THUNKS, DECODE, GELU, SEPARATE, MAX_MODES, SERVE, CB_LOG) are off unless set;
+# DISPATCH is on unless DISPATCH=0.
 #   bash experiments/gpu_session.sh [VARIANT ...]   (on the device, with wheels/ carried)
 # wheels/ (gitignored; the device image lacks tyro), fetched here once:
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 \
@@ -36,20 +37,20 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
 python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
 # Variants are the script's arguments. By default, in order of what they can decide. Session
-# 28 (H200, plan only): the Pallas loop with key splits 6,11 (`P`) took 30.2-32.1 ms over
-# three calls; none of the kernel-count cuts built on it since session 9 was faster (the
-# merge kernel +2.3 ms; merge, fused residuals and own split +3.7; with the GELU and norm
-# kernels +5.6), and neither the fixed temp allocation nor staged inputs helped. So: `P` and
-# the XLA loop (`B`, `wam-5b-serve` before session 30) on the same card; `P` traced with its
-# graphs on (the profiler otherwise runs them op by op: does a call update its graphs, and
-# what does the host do in the ~5 ms a call that is not kernel time?); `P` without command
-# buffers (what graphs save or cost); `P` with the merge kernel (traced: kernel time or
-# gaps?). Contexts are full length (the Pallas cross-attention's worst case).
+# 30 (H200, one process): `P` (the Pallas loop, key splits 6,11: `wam-5b-serve` since then)
+# 32.4 ms a `plan`, the XLA loop (`B`) 34.2; without command buffers 60.6; with the merge
+# kernel 34.9. About one graph execution in eight re-recorded a graph, and every traced call
+# (graphs on, off or op by op) started its first kernel 3.8-4.7 ms (median) after jax parsed
+# its arguments: untraced host work before the runtime's Execute (~2.3 ms) and its input
+# handling (~1 ms), most likely a cost per argument buffer (1,299 weights). So: `P`, then
+# `P` with its small weights packed (`pack=norms`: 989 buffers; `pack=small`: 463, each
+# also adds slice kernels: +208 and +403 a call, deviceless), each traced (the results'
+# `trace_plan.launch` splits that host time), then `B`; `bench_dispatch` (DISPATCH=1, on by
+# default) times a no-op handed all 1,299 buffers against one handed 100.
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P" "$B" "$P xla_enable_command_buffers_during_profiling=true" \
-    "$P xla_gpu_enable_command_buffer=" "$P merge=1"
+  set -- "$P" "$P pack=norms" "$P pack=small" "$B"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations
@@ -169,15 +170,15 @@ fi
 trace=(); (( ${TRACE:-1} )) && trace=(--trace /tmp/trace --keep_traces "$OUT")
 nmodes=${#proc_flags[@]}
 # Each process-wide flag gets MODE_S seconds over the first MODE_N variants, after the main run.
-reserve=$(( ${DISPATCH:-0} * 90 + nmodes * ${MODE_S:-100} + ${SERVE:-0} * ${SERVE_S:-300} + 5 ))
+reserve=$(( ${DISPATCH:-1} * 125 + nmodes * ${MODE_S:-100} + ${SERVE:-0} * ${SERVE_S:-300} + 5 ))
 # BENCH_ARGS: more bench_infer arguments (a CPU smoke run of this script: "--preset tiny
 # --impl xla --steps 2"; a short call: "--plan_only", `plan` compiled and timed alone, about
-# half the time a variant, no trace). CB_LOG=1 (default) logs the graphs' executions and
+# half the time a variant, no trace). CB_LOG=1 (off by default) logs the graphs' executions and
 # updates during these timed calls and sums them per variant (as the probe above does for
 # one). Its cost: two lines per graph execution (tens a call), written while the host
 # dispatches, so up to a few tenths of a ms a call where the host is the bottleneck;
-# CB_LOG=0 times without it.
-cb=(); (( ${CB_LOG:-1} )) && cb=(bash -c 'cb_log "$@"' _)
+# session 30 ran it once: about one execution in eight re-recorded a graph.
+cb=(); (( ${CB_LOG:-0} )) && cb=(bash -c 'cb_log "$@"' _)
 step $(( deadline - $(date +%s) - reserve )) "${cb[@]}" python -m experiments.bench_infer \
   --calls ${CALLS:-40} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/results.jsonl" --variants "$@"
 for f in "${proc_flags[@]}"; do
@@ -185,12 +186,12 @@ for f in "${proc_flags[@]}"; do
     python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} \
     --out "$OUT/results.jsonl" --variants "${@:1:${MODE_N:-1}}"
 done
-# Host cost per call with the serving layout's 1,299 weight buffers (tiny widths): a no-op
-# over them cost 0.91 ms as a list on the H100 (session 8, then 1,357 buffers; 3.6 ms as an
-# nnx.State).
-# DISPATCH=1 runs it.
-if (( ${DISPATCH:-0} )); then
-  step 85 python -m experiments.bench_dispatch --out "$OUT/results.jsonl"
+# Host cost per call with the serving layout's 1,299 weight buffers (tiny widths): the no-op
+# timed 0.91 ms as a list on the H100 (session 8, then 1,357 buffers; 3.6 ms as an
+# nnx.State), but jit had handed its executable one buffer; `noop_all_buffers_ms` hands it
+# all. On unless DISPATCH=0.
+if (( ${DISPATCH:-1} )); then
+  step 120 python -m experiments.bench_dispatch --out "$OUT/results.jsonl"
 fi
 # The served round trip at full size (SERVE=1, SERVE_S seconds, 300 by default: the model's
 # init, plan compiles for batches 1, 2, 4 and 8, then one robot and eight in lockstep, each

@@ -20,6 +20,8 @@ import json
 import os
 import re
 
+import numpy as np
+
 
 def find_trace(log_dir: str) -> str:
   paths = sorted(glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True))
@@ -110,6 +112,39 @@ def host_overlap(host: list[dict], a: float, b: float, top: int = 8) -> list[dic
   return [{"name": n, "ms": round(v / 1e3, 3)} for n, v in ranked]
 
 
+def launches(host: list[dict], kernels: list[dict], calls: int) -> dict:
+  """Host time from a call to its program's first kernel, for the `calls` longest program
+  executions (the traced program's; eager helpers are short), median ms: `parse_to_execute`
+  (jax's argument parsing done to the runtime's Execute: untraced per-argument work),
+  `prepare` (the runtime's input handling) and `execute_to_kernel` (thunks, graph launch)."""
+  runs = sorted((e for e in host if "LoadedExecutable::Execute" in e["name"]
+                 and "Helper" not in e["name"] and "Prepare" not in e["name"]),
+                key=lambda e: e["ts"])
+  outer, end = [], -1.0
+  for e in runs:  # the outermost of each nest of Execute events
+    if e["ts"] >= end:
+      outer.append(e)
+      end = e["ts"] + e.get("dur", 0.0)
+  outer = sorted(outer, key=lambda e: -e.get("dur", 0.0))[:calls]
+  starts = sorted(k["ts"] for k in kernels)
+  rows = []
+  for e in outer:
+    t0, t1 = e["ts"], e["ts"] + e.get("dur", 0.0)
+    parse = [p for p in host if p["name"] == "ParseArguments" and p["ts"] + p.get("dur", 0) <= t0
+             and p.get("tid") == e.get("tid")]
+    prep = [p for p in host if "ExecutePrepare" in p["name"] and t0 <= p["ts"] <= t1]
+    first = next((t for t in starts if t >= t0), None)
+    if not parse or first is None:
+      continue
+    p_end = max(p["ts"] + p.get("dur", 0.0) for p in parse)
+    rows.append((t0 - p_end, sum(p.get("dur", 0.0) for p in prep[:1]), first - t0, first - p_end))
+  if not rows:
+    return {}
+  med = lambda i: round(float(np.median([r[i] for r in rows])) / 1e3, 3)
+  return {"calls": len(rows), "parse_to_execute_ms": med(0), "prepare_ms": med(1),
+          "execute_to_kernel_ms": med(2), "parsed_to_kernel_ms": med(3)}
+
+
 def summarize(path: str, calls: int = 1, top: int = 10, hlo_text: str | None = None) -> dict:
   """Per-call kernel count, busy and span time (ms), idle gaps, the top kernels by total time
   (by name and by family, numeric suffix dropped) and the top host-side events."""
@@ -142,6 +177,7 @@ def summarize(path: str, calls: int = 1, top: int = 10, hlo_text: str | None = N
       # thunks op by op while tracing).
       "command_buffer_updates": round(updates / calls, 1),
       "long_gaps": long_gaps(kernels, shapes, host=host_events),
+      "launch": launches(host_events, kernels, calls),
       "busy_ms": round(_union_us(spans) / calls / 1e3, 3),
       "span_ms": round(span / calls / 1e3, 3),
       "top": _ranked(by_name, calls, top),

@@ -145,6 +145,27 @@ def test_idle_gaps_split_launch_latency_from_host_stalls():
       {"name": "Execute", "ms": 0.4}]
 
 
+def test_launch_times_split_a_call_before_its_first_kernel():
+  """Per traced call (us): parsing ends, the runtime's Execute starts after untraced work,
+  prepares its inputs, and the first kernel starts; an eager helper's short Execute is no call."""
+  from experiments import trace_summary
+  host, kernels = [], []
+  for t, untraced in ((0, 2000), (40_000, 3000)):
+    ex = t + 100 + untraced
+    host += [{"name": "ParseArguments", "ts": t, "dur": 100, "tid": 1},
+             {"name": "PjRtCApiLoadedExecutable::Execute", "ts": ex, "dur": 20_000, "tid": 1},
+             {"name": "CommonPjRtLoadedExecutable::Execute (jit_plan)", "ts": ex + 5, "dur": 19_000,
+              "tid": 1},
+             {"name": "CommonPjRtLoadedExecutable::ExecutePrepare", "ts": ex + 10, "dur": 900,
+              "tid": 1}]
+    kernels.append({"name": "k", "ts": ex + 1500, "dur": 10})
+  host += [{"name": "PjRtCApiLoadedExecutable::Execute", "ts": 30_000, "dur": 50, "tid": 1}]
+  kernels.append({"name": "seed", "ts": 30_020, "dur": 5})
+  assert trace_summary.launches(host, kernels, calls=2) == {
+      "calls": 2, "parse_to_execute_ms": 2.5, "prepare_ms": 0.9, "execute_to_kernel_ms": 1.5,
+      "parsed_to_kernel_ms": 4.0}
+
+
 def test_dispatch_bench_shows_the_state_flatten_cost():
   from experiments import bench_dispatch
   r = bench_dispatch.main(bench_dispatch.Args(layers=4, steps=2, calls=5))
