@@ -65,9 +65,9 @@ def pct(xs, q):
   return round(1e3 * float(np.percentile(xs, q)), 2)
 
 
-VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage", "pack",
-                "batch", "loop_impl", "impl", "kernel", "splits", "max_block", "merge", "own", "fused",
-                "gelu", "norm", "rsplits", "xla_*")
+VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
+                "pack", "batch", "loop_impl", "impl", "kernel", "splits", "max_block", "merge",
+                "own", "fused", "gelu", "norm", "rsplits", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:

@@ -122,7 +122,8 @@ def abstract_planner(cfg, steps: int, options: dict, layout: dict | None = None
                                                              state)),
                            fuse=layout.get("fuse", True), unstack=layout.get("unstack", True))
   return inference.Planner(nnx.eval_shape(build), steps, prepare=False,
-                           compiler_options=options or None, pack_weights=layout.get("pack", "none"))
+                           compiler_options=options or None,
+                           pack_weights=layout.get("pack", "none"))
 
 
 def main(a: Args) -> list[dict]:

@@ -168,7 +168,8 @@ def _copy_into(old, new):
 
 def _last_key(path) -> str:
   """The weight's own name in its module (a state path ends in the Variable's `.value`)."""
-  return str([k.key for k in path if isinstance(k, jax.tree_util.DictKey)][-1])
+  names = [k.key for k in path if isinstance(k, jax.tree_util.DictKey)]
+  return str(names[-1]) if names else ""
 
 
 def _maybe_dict(x):

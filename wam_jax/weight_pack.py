@@ -1,9 +1,10 @@
 """A call's small weights packed into one buffer per dtype, sliced back inside the program.
 
-Every array argument of a device call costs the runtime host time on every call, before the
-first kernel starts (per buffer: signature, sharding and layout checks, a usage hold and its
-events). The serving layout passes 1,299 weight buffers, ~900 of them biases, norm scales and
-modulation tables of a few KB: their count, not their bytes, is the cost. `WeightPack` keeps
+Before a program's first kernel the runtime handles each of its argument buffers on the
+host, every call. A `plan` of the serving layout passes 1,299 weight buffers, 836 of them
+biases, norm scales and modulation tables of at most 64 Ki elements, and its first kernel
+starts 3.8-4.7 ms after jax has parsed the arguments (H200 traces, session 30): if that is a
+cost per buffer, their count, not their bytes, is what a call pays. `WeightPack` keeps
 every weight over `max_size` elements as its own buffer (GEMM operands read in place), and
 any the caller marks, and concatenates the rest, per dtype, into one flat buffer; the
 program slices them back out at static, 64-element-aligned offsets. XLA fuses such a slice
