@@ -33,18 +33,21 @@ def test_small_weights_pack_per_dtype_and_slice_back_exactly():
 
 
 def test_packed_planner_passes_fewer_buffers_and_plans_the_same(tiny_model, tiny_batch):
+  """Either packing plans what the plain Planner plans, from fewer buffers; the chunk still
+  follows the observation; an unknown packing is refused by name."""
   obs = observation(tiny_batch)
   plain = inference.Planner(tiny_model, num_steps=3)
   packed = inference.Planner(tiny_model, num_steps=3, pack_weights="small")
-  assert len(packed.leaves) < len(plain.leaves) // 10  # tiny widths: every weight is small
   norms = inference.Planner(tiny_model, num_steps=3, pack_weights="norms")
-  assert len(packed.leaves) < len(norms.leaves) < len(plain.leaves)
-  np.testing.assert_array_equal(norms.plan(obs, jax.random.key(1)), packed.plan(obs, jax.random.key(1)))
-  with pytest.raises(ValueError, match="pack_weights='all'"):
-    inference.Planner(tiny_model, num_steps=3, pack_weights="all")
+  assert len(packed.leaves) < len(plain.leaves) // 10  # tiny widths: every weight is small
+  assert len(packed.leaves) < len(norms.leaves) < len(plain.leaves)  # norms keeps the biases
   ins = plain.instruction(obs["t5_embedding"])
   want = plain.plan(obs, jax.random.key(1), ins)
   got = packed.plan(obs, jax.random.key(1), packed.instruction(obs["t5_embedding"]))
   assert rel_err(got, want) < 1e-6
+  np.testing.assert_array_equal(norms.plan(obs, jax.random.key(1), ins),
+                                packed.plan(obs, jax.random.key(1), ins))
   moved = packed.plan(dict(obs, state=obs["state"] + 1), jax.random.key(1), ins)
   assert rel_err(moved, got) > 1e-3
+  with pytest.raises(ValueError, match="pack_weights='all'"):
+    inference.Planner(tiny_model, num_steps=3, pack_weights="all")
