@@ -44,7 +44,7 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # its arguments: untraced host work before the runtime's Execute (~2.3 ms) and its input
 # handling (~1 ms), most likely a cost per argument buffer (1,299 weights). So: `P`, then
 # `P` with its small weights packed (`pack=norms`: 989 buffers; `pack=small`: 463, each
-# also adds slice kernels: +208 and +403 a call, deviceless), each traced (the results'
+# also adds slice kernels: +207 and +372 a call, deviceless), each traced (the results'
 # `trace_plan.launch` splits that host time), then `B`; `bench_dispatch` (DISPATCH=1, on by
 # default) times a no-op handed all 1,299 buffers against one handed 100.
 if (( $# == 0 )); then

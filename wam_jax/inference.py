@@ -90,8 +90,8 @@ class Planner:
   (`weight_pack`), for the runtime's host time per argument and call. "norms" packs the
   norm scales and modulation tables, "small" the biases too. Where XLA cannot fuse a slice
   into its reader (a GEMM's bias, a Pallas kernel's scale) it becomes a kernel of its own:
-  `wam-5b-serve` (XLA loop), deviceless H100, passes 989 buffers for +208 kernels a `plan`
-  with "norms", 463 for +403 with "small". Not yet timed on a GPU, so off by default.
+  `wam-5b-serve`, deviceless H100, passes 989 buffers for +207 kernels a `plan` with
+  "norms", 463 for +372 with "small". Not yet timed on a GPU, so off by default.
   """
 
   def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,

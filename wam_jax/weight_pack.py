@@ -10,8 +10,8 @@ any the caller marks, and concatenates the rest, per dtype, into one flat buffer
 program slices them back out at static, 64-element-aligned offsets. XLA fuses such a slice
 into an elementwise kernel that reads it, but not into a GEMM or a custom call, and hoists
 the loop's out of the loop: there each becomes a slice kernel of its own (deviceless H100
-compile of `wam-5b-serve` with the XLA loop: +403 kernels a `plan` with every small weight
-packed, 392 of them biases; +208 with the biases kept whole).
+compile of `wam-5b-serve`: +372 kernels a `plan`, 1,179 -> 1,551, with every small weight
+packed; +207 with the biases kept whole; the Euler step's 612 unchanged).
 """
 
 from __future__ import annotations
