@@ -13,6 +13,7 @@ timed program's launches.
 
 from __future__ import annotations
 
+import bisect
 import collections
 import glob
 import gzip
@@ -132,12 +133,13 @@ def launches(host: list[dict], kernels: list[dict], calls: int) -> dict:
     t0, t1 = e["ts"], e["ts"] + e.get("dur", 0.0)
     parse = [p for p in host if p["name"] == "ParseArguments" and p["ts"] + p.get("dur", 0) <= t0
              and p.get("tid") == e.get("tid")]
-    prep = [p for p in host if "ExecutePrepare" in p["name"] and t0 <= p["ts"] <= t1]
-    first = next((t for t in starts if t >= t0), None)
-    if not parse or first is None:
+    prep = next((p.get("dur", 0.0) for p in host
+                 if "ExecutePrepare" in p["name"] and t0 <= p["ts"] <= t1), 0.0)
+    i = bisect.bisect_left(starts, t0)  # the first kernel at or after Execute
+    if not parse or i == len(starts):
       continue
     p_end = max(p["ts"] + p.get("dur", 0.0) for p in parse)
-    rows.append((t0 - p_end, sum(p.get("dur", 0.0) for p in prep[:1]), first - t0, first - p_end))
+    rows.append((t0 - p_end, prep, starts[i] - t0, starts[i] - p_end))
   if not rows:
     return {}
   med = lambda i: round(float(np.median([r[i] for r in rows])) / 1e3, 3)

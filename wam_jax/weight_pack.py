@@ -37,7 +37,10 @@ class _Slot:
 class WeightPack:
   """Where each of a flat weight list's leaves lives in the packed list."""
   slots: tuple[_Slot, ...]
-  num_buffers: int
+
+  @property
+  def num_buffers(self) -> int:
+    return 1 + max((s.buffer for s in self.slots), default=-1)
 
   @classmethod
   def plan(cls, leaves: Sequence, max_size: int = 1 << 16,
@@ -55,8 +58,8 @@ class WeightPack:
       if packed[i]:
         dtype = jnp.dtype(x.dtype)
         slots[i] = _Slot(len(whole) + dtypes.index(dtype), fill[dtype], tuple(x.shape))
-        fill[dtype] += -(-_size(x) // ALIGN) * ALIGN
-    return cls(tuple(slots), len(whole) + len(dtypes))
+        fill[dtype] += _padded(_size(x))
+    return cls(tuple(slots))
 
   def pack(self, leaves: Sequence[jax.Array]) -> list[jax.Array]:
     """The packed list (a jitted function: inside it, or on abstract leaves via eval_shape)."""
@@ -66,8 +69,8 @@ class WeightPack:
       if slot.offset is None:
         out[slot.buffer] = x
       else:
-        flat = jnp.ravel(x)
-        pad = -(-flat.size // ALIGN) * ALIGN - flat.size
+        flat = jnp.ravel(x)  # in leaf order, as `plan` gave the offsets
+        pad = _padded(flat.size) - flat.size
         parts.setdefault(slot.buffer, []).append(jnp.pad(flat, (0, pad)) if pad else flat)
     for b, chunks in parts.items():
       out[b] = jnp.concatenate(chunks)
@@ -84,3 +87,7 @@ class WeightPack:
 
 def _size(x) -> int:
   return int(np.prod(x.shape, dtype=np.int64))
+
+
+def _padded(n: int) -> int:
+  return -(-n // ALIGN) * ALIGN
