@@ -9,7 +9,8 @@ Rows: a jitted no-op over the weights passed as an nnx.State vs as a flat list (
 flatten alone: jit hands the executable only the one buffer it reads), the same no-op handed
 all the buffers and 100 of them (the runtime's cost a buffer), the two-call path (prefill,
 then loop) vs `Planner.plan` (one call), `plan` with the small weights packed
-(`Planner(pack_weights="small")`; at these widths every weight is small), and the
+(`Planner(pack_weights="small")`; at these widths every weight is small) or stacked per
+shape (`pack_weights="stack"`), and the
 `inference.prefill` + `sample_actions` wrappers, which split the model on every call.
 """
 
@@ -53,6 +54,7 @@ def main(a: Args) -> dict:
   obs = jax.tree.map(jnp.asarray, observation(example_batch(cfg, 1, seed=0)))
   planner = inference.Planner(served, a.steps)
   packed = inference.Planner(served, a.steps, pack_weights="small")
+  stacked = inference.Planner(served, a.steps, pack_weights="stack")
   state = nnx.split(served)[1]
   ins = planner.instruction(obs["t5_embedding"])
   key = jax.random.key(0)
@@ -69,6 +71,8 @@ def main(a: Args) -> dict:
          "plan_ms": median_ms(lambda: planner.plan(obs, key, ins), a.calls),
          "packed_buffers": len(packed.leaves),
          "plan_packed_ms": median_ms(lambda: packed.plan(obs, key, ins), a.calls),
+         "stacked_buffers": len(stacked.leaves),
+         "plan_stacked_ms": median_ms(lambda: stacked.plan(obs, key, ins), a.calls),
          "wrappers_ms": median_ms(lambda: inference.sample_actions(
              served, inference.prefill(served, obs, ins), key, a.steps), max(a.calls // 5, 3))}
   return benchlog.emit(row, a.out)

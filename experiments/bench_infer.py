@@ -11,9 +11,10 @@ layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
 `instruction` (prefill with the episode's cached instruction K/V), `batch` (B copies of the
 observation: what a batching server's call of B episodes costs), `stage` (`plan` on
 inputs staged into kept buffers: `Planner(stage_inputs=True)`), `pack` (small weights
-packed per dtype: `Planner(pack_weights=...)`, `norms` or `small`), `loop_impl` (the config's
-`action_attention_impl`: `xla`, `cudnn` or `pallas`), `impl` / `kernel` (`attention_impl` / `attention_kernel`, e.g.
-`impl=xla kernel=dense` for the prefill), or an `xla_*` compiler option for that compile. Reports
+packed per dtype or all stacked per shape: `Planner(pack_weights=...)`, `norms`, `small` or
+`stack`), `loop_impl` (the config's `action_attention_impl`: `xla`, `cudnn` or `pallas`),
+`impl` / `kernel` (`attention_impl` / `attention_kernel`, e.g. `impl=xla kernel=dense` for
+the prefill), or an `xla_*` compiler option for that compile. Reports
 p50/p99 over `--calls` timed calls after warm-up, each blocked on, next to its floors: weight
 bytes over the measured copy bandwidth and FLOPs over the measured matmul rate. `--trace`
 profiles each variant and adds device busy time, idle gaps, the top kernels and host events.
@@ -85,7 +86,7 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["flow_unroll"] = bool(int(value))
     elif key in ("serve", "fuse", "unstack", "instruction", "stage"):
       layout[key] = bool(int(value))
-    elif key == "pack":  # `Planner(pack_weights=...)`: none, norms or small
+    elif key == "pack":  # `Planner(pack_weights=...)`: none, norms, small or stack
       layout[key] = value
     elif key == "batch":
       layout[key] = int(value)

@@ -91,7 +91,9 @@ class Planner:
   norm scales and modulation tables, "small" the biases too. Where XLA cannot fuse a slice
   into its reader (a GEMM's bias, a Pallas kernel's scale) it becomes a kernel of its own:
   `wam-5b-serve`, deviceless H100, passes 989 buffers for +207 kernels a `plan` with
-  "norms", 463 for +372 with "small". Not yet timed on a GPU, so off by default.
+  "norms", 463 for +372 with "small". "stack" stacks the leaves of each shape and dtype
+  instead (49 buffers), indexed back along the leading axis, which XLA fuses into GEMM
+  operands too. Not yet timed on a GPU, so off by default.
   """
 
   def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,
@@ -102,12 +104,14 @@ class Planner:
     graphdef, params = nnx.split(model)
     self.leaves, treedef = jax.tree.flatten(params)
     merged = lambda leaves: jax.tree.unflatten(treedef, leaves)
-    if pack_weights not in ("none", "norms", "small"):
-      raise ValueError(f"pack_weights={pack_weights!r}: expected 'none', 'norms' or 'small'")
+    if pack_weights not in ("none", "norms", "small", "stack"):
+      raise ValueError(f"pack_weights={pack_weights!r}: expected 'none', 'norms', 'small' or "
+                       "'stack'")
     if pack_weights != "none":
       paths = [path for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
       keep = [pack_weights == "norms" and _last_key(p) == "bias" for p in paths]
-      packing = WeightPack.plan(self.leaves, keep=keep)
+      packing = (WeightPack.stack(self.leaves) if pack_weights == "stack" else
+                 WeightPack.plan(self.leaves, keep=keep))
       if all(isinstance(x, jax.Array) for x in self.leaves):
         self.leaves = jax.jit(packing.pack)(self.leaves)
       else:  # abstract weights (deviceless compiles)

@@ -1,4 +1,4 @@
-"""A call's small weights packed into one buffer per dtype, sliced back inside the program.
+"""A call's weights passed as few buffers, and taken back apart inside the program.
 
 Before a program's first kernel the runtime handles each of its argument buffers on the
 host, every call. A `plan` of the serving layout passes 1,299 weight buffers, 836 of them
@@ -29,8 +29,9 @@ ALIGN = 64  # elements: a slice's start stays 128-byte aligned in bf16
 @dataclasses.dataclass(frozen=True)
 class _Slot:
   buffer: int  # index into the packed list
-  offset: int | None  # None: the weight is the whole buffer
+  offset: int | None  # into a flat pack; None: the whole buffer or a stack's row
   shape: tuple[int, ...]
+  index: int | None = None  # row of a stack
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,26 +62,49 @@ class WeightPack:
         fill[dtype] += _padded(_size(x))
     return cls(tuple(slots))
 
+  @classmethod
+  def stack(cls, leaves: Sequence) -> WeightPack:
+    """Leaves of a shape and dtype no other leaf has stay whole, in order; the others go to
+    one stack per (shape, dtype), in first-seen order, after them."""
+    key = lambda x: (tuple(x.shape), jnp.dtype(x.dtype))
+    groups: dict = {}
+    for i, x in enumerate(leaves):
+      groups.setdefault(key(x), []).append(i)
+    whole = [g[0] for g in groups.values() if len(g) == 1]
+    stacks = [g for g in groups.values() if len(g) > 1]
+    slots = [None] * len(leaves)
+    for j, i in enumerate(sorted(whole)):
+      slots[i] = _Slot(j, None, tuple(leaves[i].shape))
+    for b, members in enumerate(stacks, start=len(whole)):
+      for row, i in enumerate(members):
+        slots[i] = _Slot(b, None, tuple(leaves[i].shape), row)
+    return cls(tuple(slots))
+
   def pack(self, leaves: Sequence[jax.Array]) -> list[jax.Array]:
     """The packed list (a jitted function: inside it, or on abstract leaves via eval_shape)."""
     out: list = [None] * self.num_buffers
     parts: dict[int, list] = {}
     for slot, x in zip(self.slots, leaves, strict=True):
-      if slot.offset is None:
+      if slot.index is not None:  # a stack's rows come in row order
+        parts.setdefault(slot.buffer, []).append(x)
+      elif slot.offset is None:
         out[slot.buffer] = x
       else:
         flat = jnp.ravel(x)  # in leaf order, as `plan` gave the offsets
         pad = _padded(flat.size) - flat.size
         parts.setdefault(slot.buffer, []).append(jnp.pad(flat, (0, pad)) if pad else flat)
+    stacked = {s.buffer for s in self.slots if s.index is not None}
     for b, chunks in parts.items():
-      out[b] = jnp.concatenate(chunks)
+      out[b] = jnp.stack(chunks) if b in stacked else jnp.concatenate(chunks)
     return out
 
   def unpack(self, buffers: Sequence[jax.Array]) -> list[jax.Array]:
     """The original leaves, in order (inside the program: static slices of the packs)."""
     if len(buffers) != self.num_buffers:
       raise ValueError(f"expected {self.num_buffers} packed buffers, got {len(buffers)}")
-    return [buffers[s.buffer] if s.offset is None else
+    return [jax.lax.index_in_dim(buffers[s.buffer], s.index, keepdims=False)
+            if s.index is not None else
+            buffers[s.buffer] if s.offset is None else
             jax.lax.slice_in_dim(buffers[s.buffer], s.offset, s.offset + _size(s)).reshape(s.shape)
             for s in self.slots]
 
