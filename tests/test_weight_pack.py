@@ -32,8 +32,30 @@ def test_small_weights_pack_per_dtype_and_slice_back_exactly():
     packing.unpack(packed[:3])
 
 
+def test_weights_stack_per_shape_and_index_back_exactly():
+  """Leaves sharing a shape and dtype become the rows of one stack, in leaf order; a leaf
+  alone in its shape or dtype stays whole; indexing gives back every value bit for bit."""
+  keys = jax.random.split(jax.random.key(0), 6)
+  leaves = [jax.random.normal(keys[0], (4, 3)),
+            jax.random.normal(keys[1], (5,)),
+            jax.random.normal(keys[2], (4, 3)),
+            jax.random.normal(keys[3], (4, 3)).astype(jnp.bfloat16),  # alone in its dtype
+            jax.random.normal(keys[4], (5,)),
+            jax.random.normal(keys[5], (4, 3))]
+  packing = WeightPack.stack(leaves)
+  assert packing.num_buffers == 3  # the bf16 leaf, then the (4, 3) and (5,) stacks
+  assert [(s.buffer, s.index) for s in packing.slots] == [(1, 0), (2, 0), (1, 1), (0, None),
+                                                           (2, 1), (1, 2)]
+  packed = jax.jit(packing.pack)(leaves)
+  assert [p.shape for p in packed] == [(4, 3), (3, 4, 3), (2, 5)]
+  back = jax.jit(packing.unpack)(packed)
+  for got, want in zip(back, leaves, strict=True):
+    assert got.dtype == want.dtype
+    np.testing.assert_array_equal(got, want)
+
+
 def test_packed_planner_passes_fewer_buffers_and_plans_the_same(tiny_model, tiny_batch):
-  """Either packing plans what the plain Planner plans, from fewer buffers; the chunk still
+  """Every packing plans what the plain Planner plans, from fewer buffers; the chunk still
   follows the observation; an unknown packing is refused by name."""
   obs = observation(tiny_batch)
   plain = inference.Planner(tiny_model, num_steps=3)
@@ -47,6 +69,9 @@ def test_packed_planner_passes_fewer_buffers_and_plans_the_same(tiny_model, tiny
   assert rel_err(got, want) < 1e-6
   np.testing.assert_array_equal(norms.plan(obs, jax.random.key(1), ins),
                                 packed.plan(obs, jax.random.key(1), ins))
+  stacked = inference.Planner(tiny_model, num_steps=3, pack_weights="stack")
+  assert len(stacked.leaves) < len(plain.leaves) // 5  # a layer's shapes repeat per layer
+  np.testing.assert_array_equal(stacked.plan(obs, jax.random.key(1), ins), got)
   moved = packed.plan(dict(obs, state=obs["state"] + 1), jax.random.key(1), ins)
   assert rel_err(moved, got) > 1e-3
   with pytest.raises(ValueError, match="pack_weights='all'"):
