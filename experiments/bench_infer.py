@@ -12,9 +12,10 @@ layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
 observation: what a batching server's call of B episodes costs), `stage` (`plan` on
 inputs staged into kept buffers: `Planner(stage_inputs=True)`), `pack` (small weights
 packed per dtype or all stacked per shape: `Planner(pack_weights=...)`, `norms`, `small` or
-`stack`), `loop_impl` (the config's `action_attention_impl`: `xla`, `cudnn` or `pallas`),
-`impl` / `kernel` (`attention_impl` / `attention_kernel`, e.g. `impl=xla kernel=dense` for
-the prefill), or an `xla_*` compiler option for that compile. Reports
+`stack`), `keep` (comma-separated weight-path patterns that stay whole: `pack_keep`),
+`loop_impl` (the config's `action_attention_impl`: `xla`, `cudnn` or `pallas`), `impl` /
+`kernel` (`attention_impl` / `attention_kernel`, e.g. `impl=xla kernel=dense` for the
+prefill), or an `xla_*` compiler option for that compile. Reports
 p50/p99 over `--calls` timed calls after warm-up, each blocked on, next to its floors: weight
 bytes over the measured copy bandwidth and FLOPs over the measured matmul rate. `--trace`
 profiles each variant and adds device busy time, idle gaps, the top kernels and host events.
@@ -67,7 +68,7 @@ def pct(xs, q):
 
 
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
-                "pack", "batch", "loop_impl", "impl", "kernel", "splits", "max_block", "merge",
+                "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits", "max_block", "merge",
                 "own", "fused", "gelu", "norm", "rsplits", "xla_*")
 
 
@@ -75,7 +76,7 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
   """"serve=1 unroll=30 xla_flag=v" -> (config overrides, layout options, compiler options)."""
   overrides, layout, options = {}, {"serve": False, "fuse": True, "unstack": True,
                                     "instruction": False, "stage": False, "pack": "none",
-                                    "batch": 1}, {}
+                                    "keep": (), "batch": 1}, {}
   for item in text.split():
     key, _, value = item.partition("=")
     if key.startswith("xla_"):
@@ -88,6 +89,8 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       layout[key] = bool(int(value))
     elif key == "pack":  # `Planner(pack_weights=...)`: none, norms, small or stack
       layout[key] = value
+    elif key == "keep":  # `Planner(pack_keep=...)`: comma-separated path patterns
+      layout[key] = tuple(value.split(","))
     elif key == "batch":
       layout[key] = int(value)
     elif key == "loop_impl":
@@ -125,7 +128,8 @@ def build_variant(cfg, params, overrides: dict, layout: dict, steps: int, option
   if layout["serve"]:
     model = serving.prepare(model, fuse=layout["fuse"], unstack=layout["unstack"])
   make = lambda n: inference.Planner(model, n, prepare=False, compiler_options=options or None,
-                                     stage_inputs=layout["stage"], pack_weights=layout["pack"])
+                                     stage_inputs=layout["stage"], pack_weights=layout["pack"],
+                                     pack_keep=layout["keep"])
   return vcfg, make(steps), make(1)
 
 

@@ -52,6 +52,10 @@ def test_weights_stack_per_shape_and_index_back_exactly():
   for got, want in zip(back, leaves, strict=True):
     assert got.dtype == want.dtype
     np.testing.assert_array_equal(got, want)
+  kept = WeightPack.stack(leaves, keep=[False] * 5 + [True])  # marked: whole, in leaf order
+  assert [(s.buffer, s.index) for s in kept.slots] == [(2, 0), (3, 0), (2, 1), (0, None),
+                                                        (3, 1), (1, None)]
+  np.testing.assert_array_equal(kept.unpack(kept.pack(leaves))[5], leaves[5])
 
 
 def test_packed_planner_passes_fewer_buffers_and_plans_the_same(tiny_model, tiny_batch):
@@ -72,6 +76,12 @@ def test_packed_planner_passes_fewer_buffers_and_plans_the_same(tiny_model, tiny
   stacked = inference.Planner(tiny_model, num_steps=3, pack_weights="stack")
   assert len(stacked.leaves) < len(plain.leaves) // 5  # a layer's shapes repeat per layer
   np.testing.assert_array_equal(stacked.plan(obs, jax.random.key(1), ins), got)
+  qkv = inference.Planner(tiny_model, num_steps=3, pack_weights="stack",
+                          pack_keep=("*/self_attn/qkv/bias",))
+  layers = tiny_model.config.num_layers
+  # Each layer's two q|k|v biases come out of stacks that other vectors of their shapes keep.
+  assert len(qkv.leaves) == len(stacked.leaves) + 2 * layers
+  np.testing.assert_array_equal(qkv.plan(obs, jax.random.key(1), ins), got)
   moved = packed.plan(dict(obs, state=obs["state"] + 1), jax.random.key(1), ins)
   assert rel_err(moved, got) > 1e-3
   with pytest.raises(ValueError, match="pack_weights='all'"):

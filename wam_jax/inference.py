@@ -13,8 +13,9 @@ one device call (one dispatch of ~1,400 weight buffers instead of two).
 
 from __future__ import annotations
 
+import fnmatch
 import functools
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -36,9 +37,14 @@ def instruction_fn(graphdef, params, t5_BSD: jax.Array) -> dict[str, jax.Array]:
 
 
 def sample_fn(graphdef, params, cache: Mapping[str, jax.Array], rng: jax.Array, prefix, prefix_len,
-              *, num_steps: int) -> jax.Array:
-  """Euler from sigma = 1 to 0; the RTC prefix is held at sigma = 0 and re-clamped each step."""
-  model = nnx.merge(graphdef, params)
+              *, num_steps: int, unpack=None) -> jax.Array:
+  """Euler from sigma = 1 to 0; the RTC prefix is held at sigma = 0 and re-clamped each step.
+
+  `unpack`: `params` are packed buffers (`weight_pack`), taken apart inside each step. Taken
+  apart once before the loop, every slice the loop reads would be copied out into a loop
+  input (XLA fuses a slice only into a reader in the same computation)."""
+  merged = lambda: nnx.merge(graphdef, params if unpack is None else unpack(params))
+  model = merged()
   mask = cache["action_mask"]
   b, t, _ = mask.shape
   hold = (jnp.arange(t)[None] < jnp.broadcast_to(prefix_len, (b,))[:, None])[..., None]
@@ -49,7 +55,7 @@ def sample_fn(graphdef, params, cache: Mapping[str, jax.Array], rng: jax.Array, 
   def step(i, carry):  # the K/V slots ride in the carry: each step overwrites its action rows
     x, kv = carry
     sigma = jnp.where(hold[..., 0], 0.0, sigmas[i])
-    v, kv = model.action_velocity_slots(cache, kv, x, sigma)
+    v, kv = (model if unpack is None else merged()).action_velocity_slots(cache, kv, x, sigma)
     return jnp.where(hold, prefix, x + (sigmas[i + 1] - sigmas[i]) * v), kv
 
   carry = (x, model.action_slots(cache))
@@ -63,10 +69,12 @@ def sample_fn(graphdef, params, cache: Mapping[str, jax.Array], rng: jax.Array, 
 
 def plan_fn(graphdef, params, observation: Mapping[str, jax.Array],
             instruction: Mapping[str, jax.Array] | None, rng: jax.Array, prefix, prefix_len,
-            *, num_steps: int) -> jax.Array:
+            *, num_steps: int, unpack=None) -> jax.Array:
   """Prefill and Euler loop as one program: the cache never leaves the device call."""
-  cache = prefill_fn(graphdef, params, observation, instruction)
-  return sample_fn(graphdef, params, cache, rng, prefix, prefix_len, num_steps=num_steps)
+  cache = prefill_fn(graphdef, params if unpack is None else unpack(params), observation,
+                     instruction)
+  return sample_fn(graphdef, params, cache, rng, prefix, prefix_len, num_steps=num_steps,
+                   unpack=unpack)
 
 
 class Planner:
@@ -93,43 +101,45 @@ class Planner:
   `wam-5b-serve`, deviceless H100, passes 989 buffers for +207 kernels a `plan` with
   "norms", 463 for +372 with "small". "stack" stacks the leaves of each shape and dtype
   instead (49 buffers), indexed back along the leading axis, which XLA fuses into GEMM
-  operands too. Not yet timed on a GPU, so off by default.
+  operands too. `pack_keep`: patterns (fnmatch) of weight paths that stay whole, e.g.
+  `"*/action/self_attn/qkv/bias"`. Not yet timed on a GPU, so off by default.
   """
 
   def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,
                compiler_options: Mapping[str, object] | None = None, stage_inputs: bool = False,
-               pack_weights: str = "none"):
+               pack_weights: str = "none", pack_keep: Sequence[str] = ()):
     if prepare and not serving.is_prepared(model):
       model = serving.prepare(model)
     graphdef, params = nnx.split(model)
     self.leaves, treedef = jax.tree.flatten(params)
-    merged = lambda leaves: jax.tree.unflatten(treedef, leaves)
+    unpack = lambda leaves: jax.tree.unflatten(treedef, leaves)
     if pack_weights not in ("none", "norms", "small", "stack"):
       raise ValueError(f"pack_weights={pack_weights!r}: expected 'none', 'norms', 'small' or "
                        "'stack'")
     if pack_weights != "none":
-      paths = [path for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
-      keep = [pack_weights == "norms" and _last_key(p) == "bias" for p in paths]
-      packing = (WeightPack.stack(self.leaves) if pack_weights == "stack" else
+      patterns = tuple(pack_keep) + (("*/bias",) if pack_weights == "norms" else ())
+      keep = [any(fnmatch.fnmatchcase(_name(path), p) for p in patterns)
+              for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
+      packing = (WeightPack.stack(self.leaves, keep) if pack_weights == "stack" else
                  WeightPack.plan(self.leaves, keep=keep))
       if all(isinstance(x, jax.Array) for x in self.leaves):
         self.leaves = jax.jit(packing.pack)(self.leaves)
       else:  # abstract weights (deviceless compiles)
         self.leaves = jax.eval_shape(packing.pack, self.leaves)
-      merged = lambda buffers: jax.tree.unflatten(treedef, packing.unpack(buffers))
+      unpack = lambda buffers: jax.tree.unflatten(treedef, packing.unpack(buffers))
     jit = functools.partial(jax.jit, compiler_options=compiler_options)
-    self._instruction = jit(lambda w, t5: instruction_fn(graphdef, merged(w), t5))
-    self._prefill = jit(lambda w, o, i: prefill_fn(graphdef, merged(w), o, i))
-    self._sample = jit(lambda w, c, r, x, n: sample_fn(graphdef, merged(w), c, r, x, n,
-                                                       num_steps=num_steps))
-    self._plan = jit(lambda w, o, i, r, x, n: plan_fn(graphdef, merged(w), o, i, r, x, n,
-                                                      num_steps=num_steps))
+    self._instruction = jit(lambda w, t5: instruction_fn(graphdef, unpack(w), t5))
+    self._prefill = jit(lambda w, o, i: prefill_fn(graphdef, unpack(w), o, i))
+    self._sample = jit(lambda w, c, r, x, n: sample_fn(graphdef, w, c, r, x, n,
+                                                       num_steps=num_steps, unpack=unpack))
+    self._plan = jit(lambda w, o, i, r, x, n: plan_fn(graphdef, w, o, i, r, x, n,
+                                                      num_steps=num_steps, unpack=unpack))
     self.stage_inputs, self._staged = stage_inputs, None
     self._stage = jax.jit(_copy_into, donate_argnums=0)
     self._plan_staged = jit(
-        lambda w, s, i, impl: plan_fn(graphdef, merged(w), s["obs"], i,
+        lambda w, s, i, impl: plan_fn(graphdef, w, s["obs"], i,
                                       jax.random.wrap_key_data(s["key"], impl=impl), s["prefix"],
-                                      s["prefix_len"], num_steps=num_steps),
+                                      s["prefix_len"], num_steps=num_steps, unpack=unpack),
         static_argnums=3)
 
   def instruction(self, t5_BSD: jax.Array) -> dict[str, jax.Array]:
@@ -170,10 +180,9 @@ def _copy_into(old, new):
   return jax.tree.map(lambda o, n: jax.lax.dynamic_update_slice(o, n, (0,) * o.ndim), old, new)
 
 
-def _last_key(path) -> str:
-  """The weight's own name in its module (a state path ends in the Variable's `.value`)."""
-  names = [k.key for k in path if isinstance(k, jax.tree_util.DictKey)]
-  return str(names[-1]) if names else ""
+def _name(path) -> str:
+  """A weight's state path as `blocks/0/action/self_attn/qkv/bias` (no Variable `.value`)."""
+  return "/".join(str(k.key) for k in path if isinstance(k, jax.tree_util.DictKey))
 
 
 def _maybe_dict(x):

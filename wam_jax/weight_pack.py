@@ -63,13 +63,13 @@ class WeightPack:
     return cls(tuple(slots))
 
   @classmethod
-  def stack(cls, leaves: Sequence) -> WeightPack:
-    """Leaves of a shape and dtype no other leaf has stay whole, in order; the others go to
-    one stack per (shape, dtype), in first-seen order, after them."""
-    key = lambda x: (tuple(x.shape), jnp.dtype(x.dtype))
+  def stack(cls, leaves: Sequence, keep: Sequence[bool] | None = None) -> WeightPack:
+    """Leaves marked in `keep`, or of a shape and dtype no other leaf has, stay whole, in
+    order; the others go to one stack per (shape, dtype), in first-seen order, after them."""
+    keep = [False] * len(leaves) if keep is None else list(keep)
     groups: dict = {}
-    for i, x in enumerate(leaves):
-      groups.setdefault(key(x), []).append(i)
+    for i, (x, k) in enumerate(zip(leaves, keep, strict=True)):
+      groups.setdefault(("whole", i) if k else (tuple(x.shape), jnp.dtype(x.dtype)), []).append(i)
     whole = [g[0] for g in groups.values() if len(g) == 1]
     stacks = [g for g in groups.values() if len(g) > 1]
     slots = [None] * len(leaves)
