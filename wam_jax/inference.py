@@ -94,15 +94,14 @@ class Planner:
   moved (`CommandBufferThunk`); fresh input buffers each call would re-record the graphs
   that read them. One more small program per call; no faster (H200, session 28: +1.3 ms).
 
-  `pack_weights`: the weights of up to 64 Ki elements travel as one buffer per dtype
-  (`weight_pack`), for the runtime's host time per argument and call. "norms" packs the
-  norm scales and modulation tables, "small" the biases too. Where XLA cannot fuse a slice
-  into its reader (a GEMM's bias, a Pallas kernel's scale) it becomes a kernel of its own:
-  `wam-5b-serve`, deviceless H100, passes 989 buffers for +207 kernels a `plan` with
-  "norms", 463 for +372 with "small". "stack" stacks the leaves of each shape and dtype
-  instead (49 buffers), indexed back along the leading axis, which XLA fuses into GEMM
-  operands too. `pack_keep`: patterns (fnmatch) of weight paths that stay whole, e.g.
-  `"*/action/self_attn/qkv/bias"`. Not yet timed on a GPU, so off by default.
+  `pack_weights`: the weights as fewer buffers (`weight_pack`), for the runtime's host time
+  per argument buffer and call. "stack": one stack per shape and dtype (49 buffers instead of
+  1,299 for `wam-5b-serve`), "small": the weights of up to 64 Ki elements as one flat buffer
+  per dtype (463), "norms": the same with the biases whole (989). A slice XLA cannot fuse
+  into its reader (a GEMM's epilogue bias, a custom call's operand) costs a kernel of its
+  own; `weight_pack` gives the deviceless counts. `pack_keep`: fnmatch patterns of weight
+  paths that stay whole, e.g. `"*/qkv/bias"` (108 buffers, 30 more kernels a `plan`). Not
+  yet timed on a GPU, so off by default.
   """
 
   def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,

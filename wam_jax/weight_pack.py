@@ -1,17 +1,25 @@
 """A call's weights passed as few buffers, and taken back apart inside the program.
 
 Before a program's first kernel the runtime handles each of its argument buffers on the
-host, every call. A `plan` of the serving layout passes 1,299 weight buffers, 836 of them
-biases, norm scales and modulation tables of at most 64 Ki elements, and its first kernel
-starts 3.8-4.7 ms after jax has parsed the arguments (H200 traces, session 30): if that is a
-cost per buffer, their count, not their bytes, is what a call pays. `WeightPack` keeps
-every weight over `max_size` elements as its own buffer (GEMM operands read in place), and
-any the caller marks, and concatenates the rest, per dtype, into one flat buffer; the
-program slices them back out at static, 64-element-aligned offsets. XLA fuses such a slice
-into an elementwise kernel that reads it, but not into a GEMM or a custom call, and hoists
-the loop's out of the loop: there each becomes a slice kernel of its own (deviceless H100
-compile of `wam-5b-serve`: +372 kernels a `plan`, 1,179 -> 1,551, with every small weight
-packed; +207 with the biases kept whole; the Euler step's 612 unchanged).
+host, every call. A `plan` of the serving layout passes 1,299 weight buffers, and its first
+kernel starts 3.8-4.7 ms after jax has parsed the arguments (H200 traces, session 30): if
+that is a cost per buffer, their count, not their bytes, is what a call pays.
+
+`WeightPack.stack` stacks the leaves of one shape and dtype (a layer's weights repeat in
+every layer) into one [n, ...] buffer each and indexes them back out along the leading
+axis: a contiguous slice, which XLA fuses into a Triton GEMM's operand as well as into an
+elementwise reader. It does not fuse one into a GEMM's epilogue (a bias added there), a
+cuBLAS call or a custom call: there the slice is a copy kernel of its own. Deviceless H100
+compile of `wam-5b-serve`'s `plan` (1,179 kernels, 612 an Euler step): 1,299 buffers -> 49,
++59 kernels and +30 a step; with the q|k|v biases kept whole (`keep`), 108 buffers and +30.
+
+`WeightPack.plan` instead keeps every weight over `max_size` elements whole and
+concatenates the rest, per dtype, into one flat buffer, sliced back out at static,
+64-element-aligned offsets, which XLA fuses into elementwise readers only (463 buffers,
++36 kernels and +31 a step; 989 and +86 with the biases kept whole).
+
+Either way the Euler loop must take the weights apart inside its body (`inference`): a
+slice taken before the loop and read inside it is copied out into a loop input.
 """
 
 from __future__ import annotations
