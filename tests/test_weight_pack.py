@@ -86,3 +86,5 @@ def test_packed_planner_passes_fewer_buffers_and_plans_the_same(tiny_model, tiny
   assert rel_err(moved, got) > 1e-3
   with pytest.raises(ValueError, match="pack_weights='all'"):
     inference.Planner(tiny_model, num_steps=3, pack_weights="all")
+  with pytest.raises(ValueError, match="pack_keep=.*needs a pack_weights"):
+    inference.Planner(tiny_model, num_steps=3, pack_keep=("*/bias",))

@@ -115,6 +115,8 @@ class Planner:
     if pack_weights not in ("none", "norms", "small", "stack"):
       raise ValueError(f"pack_weights={pack_weights!r}: expected 'none', 'norms', 'small' or "
                        "'stack'")
+    if pack_keep and pack_weights == "none":
+      raise ValueError(f"pack_keep={tuple(pack_keep)!r} needs a pack_weights other than 'none'")
     if pack_weights != "none":
       patterns = tuple(pack_keep) + (("*/bias",) if pack_weights == "norms" else ())
       keep = [any(fnmatch.fnmatchcase(_name(path), p) for p in patterns)
