@@ -10,7 +10,7 @@ flatten alone: jit hands the executable only the one buffer it reads), the same 
 all the buffers and 100 of them (the runtime's cost a buffer), the two-call path (prefill,
 then loop) vs `Planner.plan` (one call), `plan` with the small weights packed
 (`Planner(pack_weights="small")`; at these widths every weight is small) or stacked per
-shape (`pack_weights="stack"`), and the
+shape (`pack_weights="stack"`, `pack_keep=inference.STACK_KEEP`), and the
 `inference.prefill` + `sample_actions` wrappers, which split the model on every call.
 """
 
@@ -54,7 +54,8 @@ def main(a: Args) -> dict:
   obs = jax.tree.map(jnp.asarray, observation(example_batch(cfg, 1, seed=0)))
   planner = inference.Planner(served, a.steps)
   packed = inference.Planner(served, a.steps, pack_weights="small")
-  stacked = inference.Planner(served, a.steps, pack_weights="stack")
+  stacked = inference.Planner(served, a.steps, pack_weights="stack",
+                              pack_keep=inference.STACK_KEEP)
   state = nnx.split(served)[1]
   ins = planner.instruction(obs["t5_embedding"])
   key = jax.random.key(0)

@@ -43,16 +43,18 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # (graphs on, off or op by op) started its first kernel 3.8-4.7 ms (median) after jax parsed
 # its arguments: untraced host work before the runtime's Execute (~2.3 ms) and its input
 # handling (~1 ms), most likely a cost per argument buffer (1,299 weights). So: `P`, then
-# `P` with its weights stacked per shape and the q|k|v biases whole (108 buffers, kernels
-# as `P`'s), all stacked (49 buffers; +30 kernels a step, +59 outside the loop: a GEMM
-# takes no sliced bias into its epilogue) or its small weights packed (`pack=small`: 463,
-# +372 slice kernels a call; deviceless counts), each traced (the results'
-# `trace_plan.launch` splits that host time), then `B`; `bench_dispatch` (DISPATCH=1, on
-# by default) times a no-op handed all 1,299 buffers against one handed 100.
+# `P` with its weights stacked per shape but the q|k|v biases and q/k norm scales whole
+# (`inference.STACK_KEEP`: 168 buffers, `P`'s kernels and one more), all stacked (49
+# buffers; +30 kernels a step, +59 outside the loop: a GEMM takes no sliced bias into its
+# epilogue) or its small weights packed (`pack=small`: 463, +36 kernels and +31 a step;
+# deviceless counts), each traced (the results' `trace_plan.launch` splits that host
+# time), then `B`; `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all
+# 1,299 buffers against one handed 100.
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P" "$P pack=stack keep=*/qkv/bias" "$P pack=stack" "$P pack=small" "$B"
+  K="pack=stack keep=*/qkv/bias,*/norm_qk/scale"
+  set -- "$P" "$P $K" "$P pack=stack" "$P pack=small" "$B"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations

@@ -175,7 +175,7 @@ def test_dispatch_bench_shows_the_state_flatten_cost():
   # Flattening an nnx.State per call is Python work a flat list of the same arrays skips.
   assert r["noop_state_ms"] > 2 * r["noop_list_ms"]
   assert r["packed_buffers"] < 10 < r["weight_buffers"] and r["plan_packed_ms"] > 0
-  assert r["stacked_buffers"] < r["weight_buffers"] // 5 and r["plan_stacked_ms"] > 0
+  assert r["stacked_buffers"] < r["weight_buffers"] // 4 and r["plan_stacked_ms"] > 0
   assert r["noop_all_buffers_ms"] > 0 and r["noop_100_buffers_ms"] > 0
 
 

@@ -1,10 +1,13 @@
+import fnmatch
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 
 from conftest import rel_err
-from wam_jax import inference
+from wam_jax import inference, serving
 from wam_jax.batch import observation
 from wam_jax.weight_pack import ALIGN, WeightPack
 
@@ -82,6 +85,12 @@ def test_packed_planner_passes_fewer_buffers_and_plans_the_same(tiny_model, tiny
   # Each layer's two q|k|v biases come out of stacks that other vectors of their shapes keep.
   assert len(qkv.leaves) == len(stacked.leaves) + 2 * layers
   np.testing.assert_array_equal(qkv.plan(obs, jax.random.key(1), ins), got)
+  # Every pattern of the serving default names weights of the serving layout, one a layer
+  # and expert at least (a renamed module would leave a pattern keeping nothing).
+  names = [inference._name(path) for path, _ in
+           jax.tree_util.tree_flatten_with_path(nnx.split(serving.prepare(tiny_model))[1])[0]]
+  for pattern in inference.STACK_KEEP:
+    assert sum(fnmatch.fnmatchcase(n, pattern) for n in names) >= 2 * layers, pattern
   moved = packed.plan(dict(obs, state=obs["state"] + 1), jax.random.key(1), ins)
   assert rel_err(moved, got) > 1e-3
   with pytest.raises(ValueError, match="pack_weights='all'"):

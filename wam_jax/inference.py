@@ -77,6 +77,12 @@ def plan_fn(graphdef, params, observation: Mapping[str, jax.Array],
                    unpack=unpack)
 
 
+# The weights whose slices XLA does not fuse into their readers (deviceless H100 compile of
+# `wam-5b-serve`): the q|k|v biases, added in the GEMM's epilogue, and the joint q/k norm
+# scales. Stacked, each would cost a copy kernel a call, inside the Euler loop or before it.
+STACK_KEEP = ("*/qkv/bias", "*/norm_qk/scale")
+
+
 class Planner:
   """A model's inference, split once and jitted per entry point, for a control loop.
 
@@ -100,8 +106,8 @@ class Planner:
   per dtype (463), "norms": the same with the biases whole (989). A slice XLA cannot fuse
   into its reader (a GEMM's epilogue bias, a custom call's operand) costs a kernel of its
   own; `weight_pack` gives the deviceless counts. `pack_keep`: fnmatch patterns of weight
-  paths that stay whole, e.g. `"*/qkv/bias"` (108 buffers, 30 more kernels a `plan`). Not
-  yet timed on a GPU, so off by default.
+  paths that stay whole; with `STACK_KEEP`, "stack" passes 168 buffers and runs the kernels
+  of the unpacked layout (one more). Not yet timed on a GPU, so off by default.
   """
 
   def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,

@@ -11,7 +11,8 @@ axis: a contiguous slice, which XLA fuses into a Triton GEMM's operand as well a
 elementwise reader. It does not fuse one into a GEMM's epilogue (a bias added there), a
 cuBLAS call or a custom call: there the slice is a copy kernel of its own. Deviceless H100
 compile of `wam-5b-serve`'s `plan` (1,179 kernels, 612 an Euler step): 1,299 buffers -> 49,
-+59 kernels and +30 a step; with the q|k|v biases kept whole (`keep`), 108 buffers and +30.
++59 kernels and +30 a step; with the q|k|v biases and the joint q/k norm scales kept whole
+(`keep`; `inference.STACK_KEEP`), 168 buffers and one kernel more than unpacked.
 
 `WeightPack.plan` instead keeps every weight over `max_size` elements whole and
 concatenates the rest, per dtype, into one flat buffer, sliced back out at static,
