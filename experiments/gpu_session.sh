@@ -44,17 +44,18 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # its arguments: untraced host work before the runtime's Execute (~2.3 ms) and its input
 # handling (~1 ms), most likely a cost per argument buffer (1,299 weights). So: `P`, then
 # `P` with its weights stacked per shape but the q|k|v biases and q/k norm scales whole
-# (`inference.STACK_KEEP`: 168 buffers, `P`'s kernels and one more), all stacked (49
-# buffers; +30 kernels a step, +59 outside the loop: a GEMM takes no sliced bias into its
-# epilogue) or its small weights packed (`pack=small`: 463, +36 kernels and +31 a step;
-# deviceless counts), each traced (the results' `trace_plan.launch` splits that host
-# time), then `B`; `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all
-# 1,299 buffers against one handed 100.
+# (`inference.STACK_KEEP`: 168 buffers), then with only its vectors stacked (600 buffers):
+# both run `P`'s kernels (one more; deviceless counts), so the three differ in buffers
+# alone; then all stacked (49 buffers; +30 kernels a step, +59 outside the loop: a GEMM
+# takes no sliced bias into its epilogue) and `B`. Each is traced (the results'
+# `trace_plan.launch` splits that host time); `bench_dispatch` (DISPATCH=1, on by default)
+# times a no-op handed all 1,299 buffers against one handed 100. Stacked weights compile
+# slower (every layer's fusion is its own: deviceless `plan` 27 -> 65 s, 54 s vectors only).
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  K="pack=stack keep=*/qkv/bias,*/norm_qk/scale"
-  set -- "$P" "$P $K" "$P pack=stack" "$P pack=small" "$B"
+  K="pack=stack keep=*/qkv/bias,*/norm_qk/scale"  # inference.STACK_KEEP
+  set -- "$P" "$P $K" "$P $K,*/kernel" "$P pack=stack" "$B"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations

@@ -12,7 +12,11 @@ elementwise reader. It does not fuse one into a GEMM's epilogue (a bias added th
 cuBLAS call or a custom call: there the slice is a copy kernel of its own. Deviceless H100
 compile of `wam-5b-serve`'s `plan` (1,179 kernels, 612 an Euler step): 1,299 buffers -> 49,
 +59 kernels and +30 a step; with the q|k|v biases and the joint q/k norm scales kept whole
-(`keep`; `inference.STACK_KEEP`), 168 buffers and one kernel more than unpacked.
+(`keep`; `inference.STACK_KEEP`), 168 buffers and one kernel more than unpacked. The
+offsets are static, so each layer's GEMM is a fusion of its own, compiled (and on a device
+autotuned) apart from the others: the deviceless `plan` compile takes 65 s instead of 27
+(2 cores). Runtime row indices would keep the layers' fusions alike, but XLA fuses no
+dynamic slice into a GEMM: it copies them all out in one multi-output fusion.
 
 `WeightPack.plan` instead keeps every weight over `max_size` elements whole and
 concatenates the rest, per dtype, into one flat buffer, sliced back out at static,
