@@ -203,7 +203,7 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
   plan_c, c_plan = aot(planner._plan, w, obs, ins, key(0), None, n0)
   run = plan_runner(planner, plan_c, w, ins)
   row = {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps, "variant": variant,
-         "batch": layout["batch"],
+         "batch": layout["batch"], "weight_buffers": len(w),
          **floors(a, vcfg, layout), "compile_plan_s": round(c_plan, 1)}
   if a.plan_only:
     return time_plan_only(a, run, plan_c, obs_pair, row)

@@ -49,7 +49,8 @@ def test_bench_scripts_run_on_tiny(tmp_path):
   plans = bench_infer.main(bench_infer.Args(preset="tiny", impl="xla", calls=3, steps=4,
                                             variants=("serve=1 instruction=1", "",
                                                       "serve=1 instruction=1 stage=1",
-                                                      "serve=1 instruction=1 batch=3"),
+                                                      "serve=1 instruction=1 batch=3",
+                                                      "serve=1 instruction=1 pack=stack"),
                                             plan_only=True))
   for p, full in zip(plans, (rows[2], rows[0])):
     assert p["plan_only"] and p["plan_ms_p50"] > 0 and "loop_ms_p50" not in p
@@ -58,6 +59,9 @@ def test_bench_scripts_run_on_tiny(tmp_path):
   assert plans[1]["actions_rel_err_vs_first"] < 1e-5
   # Staged inputs (`Planner.plan` copying them into kept buffers): the same chunks.
   assert plans[2]["actions_rel_err_vs_first"] < 1e-6 and plans[2]["plan_obs_change_rel"] > 1e-3
+  # Stacked weights: fewer buffers handed to `plan`, the same chunks.
+  assert plans[4]["weight_buffers"] < plans[0]["weight_buffers"] // 4
+  assert plans[4]["actions_rel_err_vs_first"] < 1e-6
   # Three episodes in one call (a batching server's): its floor is the batch's, and its
   # chunks are not compared with batch 1's (other noise).
   assert plans[3]["batch"] == 3 and plans[3]["plan_ms_p50"] > 0
