@@ -107,7 +107,8 @@ class Planner:
   into its reader (a GEMM's epilogue bias, a custom call's operand) costs a kernel of its
   own; `weight_pack` gives the deviceless counts. `pack_keep`: fnmatch patterns of weight
   paths that stay whole; with `STACK_KEEP`, "stack" passes 168 buffers and runs the kernels
-  of the unpacked layout (one more). Not yet timed on a GPU, so off by default.
+  of the unpacked layout (one more). A packing copies the weights once, at construction
+  (the model keeps its own). Not yet timed on a GPU, so off by default.
   """
 
   def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,
