@@ -128,13 +128,13 @@ def launches(host: list[dict], kernels: list[dict], calls: int) -> dict:
       end = e["ts"] + e.get("dur", 0.0)
   outer = sorted(outer, key=lambda e: -e.get("dur", 0.0))[:calls]
   starts = sorted(k["ts"] for k in kernels)
+  parses = [p for p in host if p["name"] == "ParseArguments"]
+  prepares = [p for p in host if "ExecutePrepare" in p["name"]]
   rows = []
   for e in outer:
     t0, t1 = e["ts"], e["ts"] + e.get("dur", 0.0)
-    parse = [p for p in host if p["name"] == "ParseArguments" and p["ts"] + p.get("dur", 0) <= t0
-             and p.get("tid") == e.get("tid")]
-    prep = next((p.get("dur", 0.0) for p in host
-                 if "ExecutePrepare" in p["name"] and t0 <= p["ts"] <= t1), 0.0)
+    parse = [p for p in parses if p["ts"] + p.get("dur", 0) <= t0 and p.get("tid") == e.get("tid")]
+    prep = next((p.get("dur", 0.0) for p in prepares if t0 <= p["ts"] <= t1), 0.0)
     i = bisect.bisect_left(starts, t0)  # the first kernel at or after Execute
     if not parse or i == len(starts):
       continue

@@ -87,8 +87,7 @@ def test_packed_planner_passes_fewer_buffers_and_plans_the_same(tiny_model, tiny
   np.testing.assert_array_equal(qkv.plan(obs, jax.random.key(1), ins), got)
   # Every pattern of the serving default names weights of the serving layout, one a layer
   # and expert at least (a renamed module would leave a pattern keeping nothing).
-  names = [inference._name(path) for path, _ in
-           jax.tree_util.tree_flatten_with_path(nnx.split(serving.prepare(tiny_model))[1])[0]]
+  names = inference._names(nnx.split(serving.prepare(tiny_model))[1])
   for pattern in inference.STACK_KEEP:
     assert sum(fnmatch.fnmatchcase(n, pattern) for n in names) >= 2 * layers, pattern
   moved = packed.plan(dict(obs, state=obs["state"] + 1), jax.random.key(1), ins)

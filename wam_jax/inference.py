@@ -55,7 +55,7 @@ def sample_fn(graphdef, params, cache: Mapping[str, jax.Array], rng: jax.Array, 
   def step(i, carry):  # the K/V slots ride in the carry: each step overwrites its action rows
     x, kv = carry
     sigma = jnp.where(hold[..., 0], 0.0, sigmas[i])
-    v, kv = (model if unpack is None else merged()).action_velocity_slots(cache, kv, x, sigma)
+    v, kv = merged().action_velocity_slots(cache, kv, x, sigma)
     return jnp.where(hold, prefix, x + (sigmas[i + 1] - sigmas[i]) * v), kv
 
   carry = (x, model.action_slots(cache))
@@ -126,8 +126,7 @@ class Planner:
       raise ValueError(f"pack_keep={tuple(pack_keep)!r} needs a pack_weights other than 'none'")
     if pack_weights != "none":
       patterns = tuple(pack_keep) + (("*/bias",) if pack_weights == "norms" else ())
-      keep = [any(fnmatch.fnmatchcase(_name(path), p) for p in patterns)
-              for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
+      keep = [any(fnmatch.fnmatchcase(name, p) for p in patterns) for name in _names(params)]
       packing = (WeightPack.stack(self.leaves, keep) if pack_weights == "stack" else
                  WeightPack.plan(self.leaves, keep=keep))
       if all(isinstance(x, jax.Array) for x in self.leaves):
@@ -188,9 +187,11 @@ def _copy_into(old, new):
   return jax.tree.map(lambda o, n: jax.lax.dynamic_update_slice(o, n, (0,) * o.ndim), old, new)
 
 
-def _name(path) -> str:
-  """A weight's state path as `blocks/0/action/self_attn/qkv/bias` (no Variable `.value`)."""
-  return "/".join(str(k.key) for k in path if isinstance(k, jax.tree_util.DictKey))
+def _names(params) -> list[str]:
+  """Each leaf's state path, in leaf order, as `blocks/0/action/self_attn/qkv/bias` (no
+  Variable `.value`)."""
+  return ["/".join(str(k.key) for k in path if isinstance(k, jax.tree_util.DictKey))
+          for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
 
 
 def _maybe_dict(x):
