@@ -7,11 +7,11 @@ device work is small.
 
 Rows: a jitted no-op over the weights passed as an nnx.State vs as a flat list (the pytree
 flatten alone: jit hands the executable only the one buffer it reads), the same no-op handed
-all the buffers and 100 of them (the runtime's cost a buffer), the two-call path (prefill,
-then loop) vs `Planner.plan` (one call), `plan` with the small weights packed
-(`Planner(pack_weights="small")`; at these widths every weight is small) or stacked per
-shape (`pack_weights="stack"`, `pack_keep=inference.STACK_KEEP`), and the
-`inference.prefill` + `sample_actions` wrappers, which split the model on every call.
+all the buffers and 100 of them (the runtime's cost a buffer); then the two-call path
+(prefill, then loop) vs `Planner.plan` (one call) over the leaves as they are, `plan` from
+each packing of `Planner(pack_weights=...)` ("vectors", the default; "small": at these
+widths every weight is small; "stack"), and the `inference.prefill` + `sample_actions`
+wrappers, which split the model on every call.
 """
 
 from __future__ import annotations
@@ -47,36 +47,36 @@ def median_ms(fn, calls: int) -> float:
   return round(1e3 * float(np.median(times)), 3)
 
 
-def main(a: Args) -> dict:
+def main(a: Args) -> list[dict]:
+  """Two rows: the no-ops (one small compile each: they come back even where the device call
+  ends before the plans have compiled), then the plans."""
   cfg = dataclasses.replace(configs.get("tiny"), num_layers=a.layers)
-  model = WorldActionModel(cfg, rngs=nnx.Rngs(0))
-  served = serving.prepare(model)
+  served = serving.prepare(WorldActionModel(cfg, rngs=nnx.Rngs(0)))
   obs = jax.tree.map(jnp.asarray, observation(example_batch(cfg, 1, seed=0)))
-  planner = inference.Planner(served, a.steps)
-  packed = inference.Planner(served, a.steps, pack_weights="small")
-  stacked = inference.Planner(served, a.steps, pack_weights="stack",
-                              pack_keep=inference.STACK_KEEP)
+  plain = inference.Planner(served, a.steps, pack_weights="none")
   state = nnx.split(served)[1]
-  ins = planner.instruction(obs["t5_embedding"])
-  key = jax.random.key(0)
   first = jax.jit(lambda w: jax.tree.leaves(w)[0].sum())
   # jit prunes unused arguments, so `first` hands the executable one buffer; kept, all of
   # them: the difference is what the runtime spends a buffer per call (the plan passes all).
   kept = jax.jit(lambda w: jax.tree.leaves(w)[0].sum(), keep_unused=True)
-  row = {"bench": "dispatch", "layers": a.layers, "weight_buffers": len(planner.leaves),
-         "noop_state_ms": median_ms(lambda: first(state), a.calls),
-         "noop_list_ms": median_ms(lambda: first(planner.leaves), a.calls),
-         "noop_all_buffers_ms": median_ms(lambda: kept(planner.leaves), a.calls),
-         "noop_100_buffers_ms": median_ms(lambda: kept(planner.leaves[:100]), a.calls),
-         "two_calls_ms": median_ms(lambda: planner.sample(planner.prefill(obs, ins), key), a.calls),
-         "plan_ms": median_ms(lambda: planner.plan(obs, key, ins), a.calls),
-         "packed_buffers": len(packed.leaves),
-         "plan_packed_ms": median_ms(lambda: packed.plan(obs, key, ins), a.calls),
-         "stacked_buffers": len(stacked.leaves),
-         "plan_stacked_ms": median_ms(lambda: stacked.plan(obs, key, ins), a.calls),
-         "wrappers_ms": median_ms(lambda: inference.sample_actions(
-             served, inference.prefill(served, obs, ins), key, a.steps), max(a.calls // 5, 3))}
-  return benchlog.emit(row, a.out)
+  noop = benchlog.emit({
+      "bench": "dispatch_noop", "layers": a.layers, "weight_buffers": len(plain.leaves),
+      "noop_state_ms": median_ms(lambda: first(state), a.calls),
+      "noop_list_ms": median_ms(lambda: first(plain.leaves), a.calls),
+      "noop_all_buffers_ms": median_ms(lambda: kept(plain.leaves), a.calls),
+      "noop_100_buffers_ms": median_ms(lambda: kept(plain.leaves[:100]), a.calls)}, a.out)
+  ins = plain.instruction(obs["t5_embedding"])
+  key = jax.random.key(0)
+  row = {"bench": "dispatch_plan", "layers": a.layers, "weight_buffers": len(plain.leaves),
+         "two_calls_ms": median_ms(lambda: plain.sample(plain.prefill(obs, ins), key), a.calls),
+         "plan_ms": median_ms(lambda: plain.plan(obs, key, ins), a.calls)}
+  for packing in ("vectors", "small", "stack"):
+    planner = inference.Planner(served, a.steps, pack_weights=packing)
+    row[f"{packing}_buffers"] = len(planner.leaves)
+    row[f"plan_{packing}_ms"] = median_ms(lambda: planner.plan(obs, key, ins), a.calls)
+  row["wrappers_ms"] = median_ms(lambda: inference.sample_actions(
+      served, inference.prefill(served, obs, ins), key, a.steps), max(a.calls // 5, 3))
+  return [noop, benchlog.emit(row, a.out)]
 
 
 if __name__ == "__main__":

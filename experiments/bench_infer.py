@@ -10,9 +10,9 @@ variant is compiled and timed against the same weights. A variant is space-separ
 layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
 `instruction` (prefill with the episode's cached instruction K/V), `batch` (B copies of the
 observation: what a batching server's call of B episodes costs), `stage` (`plan` on
-inputs staged into kept buffers: `Planner(stage_inputs=True)`), `pack` (small weights
-packed per dtype or all stacked per shape: `Planner(pack_weights=...)`, `norms`, `small` or
-`stack`), `keep` (comma-separated weight-path patterns that stay whole: `pack_keep`),
+inputs staged into kept buffers: `Planner(stage_inputs=True)`), `pack` (`Planner(pack_weights=...)`:
+`vectors`, the Planner's default and so every variant's without `pack`, `none`, `stack`,
+`small` or `norms`), `keep` (comma-separated weight-path patterns that stay whole: `pack_keep`),
 `loop_impl` (the config's `action_attention_impl`: `xla`, `cudnn` or `pallas`), `impl` /
 `kernel` (`attention_impl` / `attention_kernel`, e.g. `impl=xla kernel=dense` for the
 prefill), or an `xla_*` compiler option for that compile. Reports
@@ -75,7 +75,8 @@ VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instructio
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
   """"serve=1 unroll=30 xla_flag=v" -> (config overrides, layout options, compiler options)."""
   overrides, layout, options = {}, {"serve": False, "fuse": True, "unstack": True,
-                                    "instruction": False, "stage": False, "pack": "none",
+                                    "instruction": False, "stage": False,
+                                    "pack": inference.DEFAULT_PACKING,
                                     "keep": (), "batch": 1}, {}
   for item in text.split():
     key, _, value = item.partition("=")
@@ -87,7 +88,7 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["flow_unroll"] = bool(int(value))
     elif key in ("serve", "fuse", "unstack", "instruction", "stage"):
       layout[key] = bool(int(value))
-    elif key == "pack":  # `Planner(pack_weights=...)`: none, norms, small or stack
+    elif key == "pack":  # `Planner(pack_weights=...)`: `inference.PACKINGS`
       layout[key] = value
     elif key == "keep":  # `Planner(pack_keep=...)`: comma-separated path patterns
       layout[key] = tuple(value.split(","))
@@ -203,7 +204,7 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
   plan_c, c_plan = aot(planner._plan, w, obs, ins, key(0), None, n0)
   run = plan_runner(planner, plan_c, w, ins)
   row = {"kernel": a.kernel, "impl": a.impl, "flow_steps": a.steps, "variant": variant,
-         "batch": layout["batch"], "weight_buffers": len(w),
+         "batch": layout["batch"], "packing": layout["pack"], "weight_buffers": len(w),
          **floors(a, vcfg, layout), "compile_plan_s": round(c_plan, 1)}
   if a.plan_only:
     return time_plan_only(a, run, plan_c, obs_pair, row)

@@ -36,26 +36,21 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
 # The card's XLA target description, for deviceless kernel counts (experiments/targets/).
 python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
-# Variants are the script's arguments. By default, in order of what they can decide. Session
-# 30 (H200, one process): `P` (the Pallas loop, key splits 6,11: `wam-5b-serve` since then)
-# 32.4 ms a `plan`, the XLA loop (`B`) 34.2; without command buffers 60.6; with the merge
-# kernel 34.9. About one graph execution in eight re-recorded a graph, and every traced call
-# (graphs on, off or op by op) started its first kernel 3.8-4.7 ms (median) after jax parsed
-# its arguments: untraced host work before the runtime's Execute (~2.3 ms) and its input
-# handling (~1 ms), most likely a cost per argument buffer (1,299 weights). So: `P`, then
-# `P` with its weights stacked per shape but the q|k|v biases and q/k norm scales whole
-# (`inference.STACK_KEEP`: 168 buffers), then with only its vectors stacked (600 buffers):
-# both run `P`'s kernels (one more; deviceless counts), so the three differ in buffers
-# alone; then all stacked (49 buffers; +30 kernels a step, +59 outside the loop: a GEMM
-# takes no sliced bias into its epilogue) and `B`. Each is traced (the results'
-# `trace_plan.launch` splits that host time); `bench_dispatch` (DISPATCH=1, on by default)
-# times a no-op handed all 1,299 buffers against one handed 100. Stacked weights compile
-# slower (every layer's fusion is its own: deviceless `plan` 27 -> 65 s, 54 s vectors only).
+# Variants are the script's arguments. By default, in order of what they can decide. `P` is
+# `wam-5b-serve` as `Planner` runs it: the Pallas loop, key splits 6,11, its vectors stacked
+# (`pack_weights="vectors"`, 600 buffers). Session 32 (H200, one process each): `P` 29.3 ms a
+# `plan` against 30.4 with the 1,299 leaves as they are (`P pack=none`); then, in the other
+# order, 29.7 and 29.9 against 31.7 and 31.9; stacking the matrices too cost +7.7 ms (each
+# copied out before its GEMM). So: `P`, `P pack=none` (does the gain hold on this card), the
+# XLA loop (`B`), then `P pack=none` with XLA's exhaustive Triton tiling search (the loop's
+# GEMMs at M = 32 stream their weights at ~2 TB/s: do other tilings do better; its compile
+# is the slowest, so it goes last). Each is traced (`trace_plan.launch` splits the host time
+# before the first kernel); `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed
+# all 1,299 buffers against one handed 100 (its first row; the plans take longer).
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  K="pack=stack keep=*/qkv/bias,*/norm_qk/scale"  # inference.STACK_KEEP
-  set -- "$P" "$P $K" "$P $K,*/kernel" "$P pack=stack" "$B"
+  set -- "$P" "$P pack=none" "$B" "$P pack=none xla_gpu_exhaustive_tiling_search=true"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations

@@ -123,7 +123,7 @@ def abstract_planner(cfg, steps: int, options: dict, layout: dict | None = None
                            fuse=layout.get("fuse", True), unstack=layout.get("unstack", True))
   return inference.Planner(nnx.eval_shape(build), steps, prepare=False,
                            compiler_options=options or None,
-                           pack_weights=layout.get("pack", "none"),
+                           pack_weights=layout.get("pack", inference.DEFAULT_PACKING),
                            pack_keep=layout.get("keep", ()))
 
 

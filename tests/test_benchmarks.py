@@ -50,7 +50,8 @@ def test_bench_scripts_run_on_tiny(tmp_path):
                                             variants=("serve=1 instruction=1", "",
                                                       "serve=1 instruction=1 stage=1",
                                                       "serve=1 instruction=1 batch=3",
-                                                      "serve=1 instruction=1 pack=stack"),
+                                                      "serve=1 instruction=1 pack=stack",
+                                                      "serve=1 instruction=1 pack=none"),
                                             plan_only=True))
   for p, full in zip(plans, (rows[2], rows[0])):
     assert p["plan_only"] and p["plan_ms_p50"] > 0 and "loop_ms_p50" not in p
@@ -59,9 +60,12 @@ def test_bench_scripts_run_on_tiny(tmp_path):
   assert plans[1]["actions_rel_err_vs_first"] < 1e-5
   # Staged inputs (`Planner.plan` copying them into kept buffers): the same chunks.
   assert plans[2]["actions_rel_err_vs_first"] < 1e-6 and plans[2]["plan_obs_change_rel"] > 1e-3
-  # Stacked weights: fewer buffers handed to `plan`, the same chunks.
-  assert plans[4]["weight_buffers"] < plans[0]["weight_buffers"] // 4
+  # The default packing (vectors stacked) hands `plan` fewer buffers than the leaves as they
+  # are, all of them stacked fewer still; the chunks are the same.
+  assert [p["packing"] for p in (plans[5], plans[0], plans[4])] == ["none", "vectors", "stack"]
+  assert plans[5]["weight_buffers"] > plans[0]["weight_buffers"] > plans[4]["weight_buffers"]
   assert plans[4]["actions_rel_err_vs_first"] < 1e-6
+  assert plans[5]["actions_rel_err_vs_first"] < 1e-6
   # Three episodes in one call (a batching server's): its floor is the batch's, and its
   # chunks are not compared with batch 1's (other noise).
   assert plans[3]["batch"] == 3 and plans[3]["plan_ms_p50"] > 0
@@ -72,15 +76,15 @@ def test_variant_parsing():
   assert bench_infer.parse_variant("unroll=30 flow_unroll=1 xla_gpu_graph_min_graph_size=1") == (
       {"inference_unroll": 30, "flow_unroll": True},
       {"serve": False, "fuse": True, "unstack": True, "instruction": False, "stage": False,
-       "pack": "none", "keep": (), "batch": 1}, {"xla_gpu_graph_min_graph_size": "1"})
+       "pack": "vectors", "keep": (), "batch": 1}, {"xla_gpu_graph_min_graph_size": "1"})
   assert bench_infer.parse_variant("serve=1 fuse=0 instruction=1 loop_impl=xla")[:2] == (
       {"action_attention_impl": "xla"},
       {"serve": True, "fuse": False, "unstack": True, "instruction": True, "stage": False,
-       "pack": "none", "keep": (), "batch": 1})
+       "pack": "vectors", "keep": (), "batch": 1})
   assert bench_infer.parse_variant("serve=1 stage=1 own=1")[:2] == (
       {"decode_own_split": True},
       {"serve": True, "fuse": True, "unstack": True, "instruction": False, "stage": True,
-       "pack": "none", "keep": (), "batch": 1})
+       "pack": "vectors", "keep": (), "batch": 1})
   assert bench_infer.parse_variant("serve=1 batch=8")[1]["batch"] == 8
   assert bench_infer.parse_variant("serve=1 pack=norms")[1]["pack"] == "norms"
   assert bench_infer.parse_variant("serve=1 pack=stack keep=*/bias,a/b")[1]["keep"] == (
@@ -174,13 +178,15 @@ def test_launch_times_split_a_call_before_its_first_kernel():
 
 def test_dispatch_bench_shows_the_state_flatten_cost():
   from experiments import bench_dispatch
-  r = bench_dispatch.main(bench_dispatch.Args(layers=4, steps=2, calls=5))
-  assert r["weight_buffers"] > 150 and r["plan_ms"] > 0 and r["wrappers_ms"] > 0
+  noop, r = bench_dispatch.main(bench_dispatch.Args(layers=4, steps=2, calls=5))
+  assert noop["weight_buffers"] == r["weight_buffers"] > 150
+  assert r["plan_ms"] > 0 and r["wrappers_ms"] > 0
   # Flattening an nnx.State per call is Python work a flat list of the same arrays skips.
-  assert r["noop_state_ms"] > 2 * r["noop_list_ms"]
-  assert r["packed_buffers"] < 10 < r["weight_buffers"] and r["plan_packed_ms"] > 0
-  assert r["stacked_buffers"] < r["weight_buffers"] // 4 and r["plan_stacked_ms"] > 0
-  assert r["noop_all_buffers_ms"] > 0 and r["noop_100_buffers_ms"] > 0
+  assert noop["noop_state_ms"] > 2 * noop["noop_list_ms"]
+  assert noop["noop_all_buffers_ms"] > 0 and noop["noop_100_buffers_ms"] > 0
+  assert r["small_buffers"] < 10 < r["weight_buffers"] and r["plan_small_ms"] > 0
+  assert r["stack_buffers"] < r["vectors_buffers"] < r["weight_buffers"] // 2
+  assert r["plan_stack_ms"] > 0 and r["plan_vectors_ms"] > 0
 
 
 def test_kernel_count_reads_launches_per_loop_body():

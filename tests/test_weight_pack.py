@@ -65,7 +65,7 @@ def test_packed_planner_passes_fewer_buffers_and_plans_the_same(tiny_model, tiny
   """Every packing plans what the plain Planner plans, from fewer buffers; the chunk still
   follows the observation; an unknown packing is refused by name."""
   obs = observation(tiny_batch)
-  plain = inference.Planner(tiny_model, num_steps=3)
+  plain = inference.Planner(tiny_model, num_steps=3, pack_weights="none")
   packed = inference.Planner(tiny_model, num_steps=3, pack_weights="small")
   norms = inference.Planner(tiny_model, num_steps=3, pack_weights="norms")
   assert len(packed.leaves) < len(plain.leaves) // 10  # tiny widths: every weight is small
@@ -90,9 +90,22 @@ def test_packed_planner_passes_fewer_buffers_and_plans_the_same(tiny_model, tiny
   names = inference._names(nnx.split(serving.prepare(tiny_model))[1])
   for pattern in inference.STACK_KEEP:
     assert sum(fnmatch.fnmatchcase(n, pattern) for n in names) >= 2 * layers, pattern
+  # The default stacks the vectors only: every GEMM matrix and STACK_KEEP weight is handed
+  # over whole, as its own buffer.
+  default = inference.Planner(tiny_model, num_steps=3)
+  slots = default.packing.slots
+  for n, slot in zip(names, slots, strict=True):
+    if n.endswith(("/kernel", "/qkv/bias", "/norm_qk/scale")):
+      assert slot.index is None, n
+  assert sum(s.index is not None for s in slots) > len(slots) // 2  # tiny: most are vectors
+  kept = [any(fnmatch.fnmatchcase(n, p) for p in inference.STACK_KEEP + inference.MATRICES)
+          for n in names]
+  shapes = {(x.shape, x.dtype) for x, k in zip(plain.leaves, kept, strict=True) if not k}
+  assert sum(kept) < len(default.leaves) <= sum(kept) + len(shapes) < len(plain.leaves)
+  np.testing.assert_array_equal(default.plan(obs, jax.random.key(1), ins), got)
   moved = packed.plan(dict(obs, state=obs["state"] + 1), jax.random.key(1), ins)
   assert rel_err(moved, got) > 1e-3
   with pytest.raises(ValueError, match="pack_weights='all'"):
     inference.Planner(tiny_model, num_steps=3, pack_weights="all")
   with pytest.raises(ValueError, match="pack_keep=.*needs a pack_weights"):
-    inference.Planner(tiny_model, num_steps=3, pack_keep=("*/bias",))
+    inference.Planner(tiny_model, num_steps=3, pack_weights="none", pack_keep=("*/bias",))

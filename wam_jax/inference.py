@@ -8,7 +8,8 @@ fixed, `prefix_len` is traced, so replanning with a different prefix never recom
 
 These wrappers split the model on every call (~50 ms of Python at 30 layers). A control
 loop uses `Planner`: the serving layout split once, and `plan` = prefill + Euler loop in
-one device call (one dispatch of ~1,400 weight buffers instead of two).
+one device call (one dispatch of the weights instead of two), from 600 weight buffers instead
+of 1,299 (`Planner`'s `pack_weights`).
 """
 
 from __future__ import annotations
@@ -81,6 +82,12 @@ def plan_fn(graphdef, params, observation: Mapping[str, jax.Array],
 # `wam-5b-serve`): the q|k|v biases, added in the GEMM's epilogue, and the joint q/k norm
 # scales. Stacked, each would cost a copy kernel a call, inside the Euler loop or before it.
 STACK_KEEP = ("*/qkv/bias", "*/norm_qk/scale")
+# `pack_weights="vectors"` keeps these whole as well: compiled on a device (not deviceless),
+# XLA copies each stacked matrix out before its GEMM (H200, session 32: 180 `memcpy128` an
+# Euler step, `plan` 38.1 ms against 29.3 with the matrices whole).
+MATRICES = ("*/kernel",)
+PACKINGS = ("vectors", "none", "stack", "small", "norms")
+DEFAULT_PACKING = "vectors"
 
 
 class Planner:
@@ -101,34 +108,40 @@ class Planner:
   that read them. One more small program per call; no faster (H200, session 28: +1.3 ms).
 
   `pack_weights`: the weights as fewer buffers (`weight_pack`), for the runtime's host time
-  per argument buffer and call. "stack": one stack per shape and dtype (49 buffers instead of
-  1,299 for `wam-5b-serve`), "small": the weights of up to 64 Ki elements as one flat buffer
-  per dtype (463), "norms": the same with the biases whole (989). A slice XLA cannot fuse
-  into its reader (a GEMM's epilogue bias, a custom call's operand) costs a kernel of its
-  own; `weight_pack` gives the deviceless counts. `pack_keep`: fnmatch patterns of weight
-  paths that stay whole; with `STACK_KEEP`, "stack" passes 168 buffers and runs the kernels
-  of the unpacked layout (one more). A packing copies the weights once, at construction
-  (the model keeps its own). Not yet timed on a GPU, so off by default.
+  per argument buffer and call. "vectors" (the default): the biases, norm scales and
+  modulation tables stacked per shape and dtype, the GEMM matrices and `STACK_KEEP` whole:
+  600 buffers instead of 1,299 for `wam-5b-serve`, the same kernels, and `plan` 1.1-2.0 ms
+  faster on an H200 (session 32, one process each: 29.3 against 30.4 ms; 29.7 and 29.9
+  against 31.7 and 31.9). Its price is compile time: every layer's fusions read their own
+  offsets, so they are compiled apart (`plan` 38-56 s instead of 24-29 s there). "none": the
+  leaves as they are. "stack": every weight stacked (49 buffers; with `pack_keep=STACK_KEEP`
+  168, and 38.1 ms on that H200: see `MATRICES`), "small": the weights of up to 64 Ki elements as one
+  flat buffer per dtype (463), "norms": the same with the biases whole (989). A slice XLA
+  cannot fuse into its reader costs a kernel of its own; `weight_pack` gives the deviceless
+  counts. `pack_keep`: more fnmatch patterns of weight paths that stay whole. A packing
+  copies the packed weights once, at construction (the model keeps its own).
   """
 
   def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,
                compiler_options: Mapping[str, object] | None = None, stage_inputs: bool = False,
-               pack_weights: str = "none", pack_keep: Sequence[str] = ()):
+               pack_weights: str = DEFAULT_PACKING, pack_keep: Sequence[str] = ()):
     if prepare and not serving.is_prepared(model):
       model = serving.prepare(model)
     graphdef, params = nnx.split(model)
     self.leaves, treedef = jax.tree.flatten(params)
     unpack = lambda leaves: jax.tree.unflatten(treedef, leaves)
-    if pack_weights not in ("none", "norms", "small", "stack"):
-      raise ValueError(f"pack_weights={pack_weights!r}: expected 'none', 'norms', 'small' or "
-                       "'stack'")
+    if pack_weights not in PACKINGS:
+      raise ValueError(f"pack_weights={pack_weights!r}: expected one of {', '.join(PACKINGS)}")
     if pack_keep and pack_weights == "none":
       raise ValueError(f"pack_keep={tuple(pack_keep)!r} needs a pack_weights other than 'none'")
+    self.packing: WeightPack | None = None  # where each weight lies in `leaves`
     if pack_weights != "none":
-      patterns = tuple(pack_keep) + (("*/bias",) if pack_weights == "norms" else ())
+      patterns = tuple(pack_keep) + {"norms": ("*/bias",),
+                                     "vectors": STACK_KEEP + MATRICES}.get(pack_weights, ())
       keep = [any(fnmatch.fnmatchcase(name, p) for p in patterns) for name in _names(params)]
-      packing = (WeightPack.stack(self.leaves, keep) if pack_weights == "stack" else
-                 WeightPack.plan(self.leaves, keep=keep))
+      self.packing = packing = (
+          WeightPack.stack(self.leaves, keep) if pack_weights in ("stack", "vectors")
+          else WeightPack.plan(self.leaves, keep=keep))
       if all(isinstance(x, jax.Array) for x in self.leaves):
         self.leaves = jax.jit(packing.pack)(self.leaves)
       else:  # abstract weights (deviceless compiles)
