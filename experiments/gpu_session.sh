@@ -38,19 +38,20 @@ python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
 # Variants are the script's arguments. By default, in order of what they can decide. `P` is
 # `wam-5b-serve` as `Planner` runs it: the Pallas loop, key splits 6,11, its vectors stacked
-# (`pack_weights="vectors"`, 600 buffers). Session 32 (H200, one process each): `P` 29.3 ms a
-# `plan` against 30.4 with the 1,299 leaves as they are (`P pack=none`); then, in the other
-# order, 29.7 and 29.9 against 31.7 and 31.9; stacking the matrices too cost +7.7 ms (each
-# copied out before its GEMM). So: `P`, `P pack=none` (does the gain hold on this card), the
-# XLA loop (`B`), then `P pack=none` with XLA's exhaustive Triton tiling search (the loop's
-# GEMMs at M = 32 stream their weights at ~2 TB/s: do other tilings do better; its compile
-# is the slowest, so it goes last). Each is traced (`trace_plan.launch` splits the host time
-# before the first kernel); `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed
-# all 1,299 buffers against one handed 100 (its first row; the plans take longer).
+# (`pack_weights="vectors"`, 600 buffers). Session 32, `--plan_only`, one process each: H100
+# `P` 31.4 ms a `plan` against 34.0 with the 1,299 leaves as they are (`P pack=none`), the
+# XLA loop (`B`) 33.5; H200 29.3 against 30.4, then in the other order 29.7 and 29.9 against
+# 31.7 and 31.9; stacking the matrices too cost +7.7 ms (each copied out before its GEMM).
+# So: `P`, `P pack=none` and `B`, traced (`trace_plan.launch` splits the host time before
+# the first kernel; no H100 trace of the packing yet). `bench_dispatch` (DISPATCH=1, on by
+# default) times a no-op handed all 1,299 buffers against one handed 100 (its first row).
+# XLA's exhaustive Triton tiling search (`xla_gpu_exhaustive_tiling_search=true`) needs a
+# call of its own: after other variants its compile took as long as theirs (30 s) and it
+# timed +0.8 ms, most likely from the in-process autotuning results of the variants before.
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P" "$P pack=none" "$B" "$P pack=none xla_gpu_exhaustive_tiling_search=true"
+  set -- "$P" "$P pack=none" "$B"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations

@@ -251,14 +251,15 @@ def _wam_5b_serve() -> ModelConfig:
 
       planner = inference.Planner(WorldActionModel(configs.get("wam-5b-serve"), rngs=...))
 
-  H200 bf16, batch 1, full-length contexts: `Planner.plan` (prefill + 10 steps, one call,
-  the Planner's default packing of the weights) 29.3-29.9 ms (session 32; 30.4-31.9 with the
-  weights unpacked, in the same processes). Session 30, unpacked: 32.4 ms, the loop alone
-  27.5 ms; with XLA's attention in the loop (`action_attention_impl="xla"`, this preset
-  before) 34.2 and 29.7 ms. H100 (session 8): 34.7 against 35.5 ms; separate prefill and
-  loop calls 39.3 ms, the training layout rolled 71.8 ms; ~20 s of compile per program
-  unpacked (`plan` 38-56 s packed, session 32). Off CUDA the kernel runs interpreted (a CPU
-  test's speed): serve there with `action_attention_impl="xla"`. Same parameters as wam-5b."""
+  bf16, batch 1, full-length contexts, `Planner.plan` (prefill + 10 steps, one call, the
+  Planner's default packing of the weights), session 32: H100 31.4 ms p50 (34.0 with the
+  weights unpacked, the same process; the XLA loop 33.5), H200 29.3-29.9 ms (30.4-31.9).
+  Session 30, unpacked: 32.4 ms, the loop alone 27.5 ms; with XLA's attention in the loop
+  (`action_attention_impl="xla"`, this preset before) 34.2 and 29.7 ms. H100 (session 8,
+  unpacked): 34.7 against 35.5 ms; separate prefill and loop calls 39.3 ms, the training
+  layout rolled 71.8 ms; ~20 s of compile per program unpacked (`plan` packed: 63 s on the
+  H100, 38-56 s on the H200). Off CUDA the kernel runs interpreted (a CPU test's speed):
+  serve there with `action_attention_impl="xla"`. Same parameters as wam-5b."""
   return dataclasses.replace(_wam_5b(), name="wam-5b-serve", action_attention_impl="pallas",
                              decode_splits=(6, 11))
 

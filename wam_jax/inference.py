@@ -110,16 +110,17 @@ class Planner:
   `pack_weights`: the weights as fewer buffers (`weight_pack`), for the runtime's host time
   per argument buffer and call. "vectors" (the default): the biases, norm scales and
   modulation tables stacked per shape and dtype, the GEMM matrices and `STACK_KEEP` whole:
-  600 buffers instead of 1,299 for `wam-5b-serve`, the same kernels, and `plan` 1.1-2.0 ms
-  faster on an H200 (session 32, one process each: 29.3 against 30.4 ms; 29.7 and 29.9
-  against 31.7 and 31.9). Its price is compile time: every layer's fusions read their own
-  offsets, so they are compiled apart (`plan` 38-56 s instead of 24-29 s there). "none": the
-  leaves as they are. "stack": every weight stacked (49 buffers; with `pack_keep=STACK_KEEP`
-  168, and 38.1 ms on that H200: see `MATRICES`), "small": the weights of up to 64 Ki elements as one
-  flat buffer per dtype (463), "norms": the same with the biases whole (989). A slice XLA
-  cannot fuse into its reader costs a kernel of its own; `weight_pack` gives the deviceless
-  counts. `pack_keep`: more fnmatch patterns of weight paths that stay whole. A packing
-  copies the packed weights once, at construction (the model keeps its own).
+  600 buffers instead of 1,299 for `wam-5b-serve`, the same kernels, and a faster `plan`
+  (session 32, one process each: H100 31.4 against 34.0 ms; H200 29.3 against 30.4, then
+  29.7 and 29.9 against 31.7 and 31.9). Its price is compile time: every layer's fusions
+  read their own offsets, so they are compiled apart (`plan` 63 s instead of 31 on the H100,
+  38-56 s instead of 24-29 on the H200). "none": the leaves as they are. "stack": every
+  weight stacked (49 buffers; with `pack_keep=STACK_KEEP` 168, and 38.1 ms on that H200: see
+  `MATRICES`), "small": the weights of up to 64 Ki elements as one flat buffer per dtype
+  (463), "norms": the same with the biases whole (989). A slice XLA cannot fuse into its
+  reader costs a kernel of its own; `weight_pack` gives the deviceless counts. `pack_keep`:
+  more fnmatch patterns of weight paths that stay whole. A packing copies the packed weights
+  once, at construction (the model keeps its own).
   """
 
   def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,

@@ -4,7 +4,7 @@ Before a program's first kernel the runtime handles each of its argument buffers
 host, every call. A `plan` of the serving layout passes 1,299 weight buffers, and its first
 kernel starts 3.4 ms after jax has parsed the arguments (H200 trace, session 32); with its
 vectors stacked (600 buffers, `inference.Planner`'s default) 2.5 ms, and the call is 1.1-2.0
-ms faster: their count, not their bytes, is what a call pays.
+ms faster there, 2.6 ms on an H100: their count, not their bytes, is what a call pays.
 
 `WeightPack.stack` stacks the leaves of one shape and dtype (a layer's weights repeat in
 every layer) into one [n, ...] buffer each and indexes them back out along the leading axis:
@@ -16,11 +16,11 @@ compile of `wam-5b-serve`'s `plan` (1,179 kernels, 612 an Euler step): 1,299 buf
 (`keep`; `inference.STACK_KEEP`), 168 buffers and one kernel more than unpacked. Compiled on
 an H200, though, each stacked matrix was copied out before its GEMM (180 copies a step: +7.7
 ms a `plan`), so the Planner stacks only the vectors. The offsets are static, so each
-layer's fusions are their own, compiled (and on a device autotuned) apart from the
-others: the deviceless `plan` compile takes 65 s instead of 27 (2 cores), and on the H200
-`plan` with its vectors stacked compiled in 38-56 s instead of 24-29. Runtime row indices
-would keep the layers' fusions alike, but XLA fuses no dynamic slice into a GEMM: it copies
-them all out in one multi-output fusion.
+layer's fusions are their own, compiled (and on a device autotuned) apart from the others:
+the deviceless `plan` compile takes 65 s instead of 27 (2 cores), and on the H200 `plan`
+with its vectors stacked compiled in 38-56 s instead of 24-29 (H100: 63 s, 31). Runtime row
+indices would keep the layers' fusions alike, but XLA fuses no dynamic slice into a GEMM: it
+copies them all out in one multi-output fusion.
 
 `WeightPack.plan` instead keeps every weight over `max_size` elements whole and
 concatenates the rest, per dtype, into one flat buffer, sliced back out at static,
