@@ -31,7 +31,7 @@ import tyro
 
 from envs import closed_loop, suite_of
 from envs.perturb import AXES, Perturbation
-from experiments import embedded, report
+from experiments import compile_cache, embedded, report
 
 CONFIG_KEYS = ("policy", "flow_steps", "replan_every", "prefix")
 
@@ -50,6 +50,7 @@ class Args:
   record: int = 2
   open_loop_batches: int = 0   # > 0: also the open-loop error of each checkpoint (held-out)
   out: str = "runs/eval"
+  compile_cache: str | None = None   # XLA's on-disk cache (`compile_cache`; "": off)
 
 
 def expand(perturbations) -> list[Perturbation]:
@@ -112,6 +113,7 @@ def cells(a: Args):
 
 
 def main(a: Args) -> list[dict]:
+  compile_cache.enable(a.compile_cache)
   out = Path(a.out)
   out.mkdir(parents=True, exist_ok=True)
   groups: dict = {}

@@ -41,7 +41,7 @@ import traceback
 import numpy as np
 import tyro
 
-from experiments import wire
+from experiments import compile_cache, wire
 from experiments.batching import PlanBatcher
 from experiments.policies import ModelPolicy, load_checkpoint
 from input_pipeline import embodiments, normalization
@@ -65,6 +65,7 @@ class Args:
   seed: int = 0
   max_batch: int = 8                # plans of concurrent connections joined into one call
   batch_wait_ms: float = 0.0        # > 0: wait this long for more plans to join a call
+  compile_cache: str | None = None  # XLA's on-disk cache (`compile_cache`; "": off)
 
 
 class Session:
@@ -244,6 +245,7 @@ def make_server(policy: ModelPolicy, batcher: PlanBatcher, meta: dict, host: str
 
 
 def main(a: Args) -> None:
+  compile_cache.enable(a.compile_cache)  # a restart loads the planner instead of compiling it
   policy, meta = build_policy(a)
   batcher = PlanBatcher(policy.planner, a.max_batch, a.batch_wait_ms)
   meta["warmup_s"] = round(warm_up(policy, batcher), 3)

@@ -29,7 +29,7 @@ from tensorboardX import SummaryWriter
 
 from checkpoints.manager import TrainCheckpointer
 from checkpoints.params_io import restore_model
-from experiments import embedded, flops, loop, open_loop
+from experiments import compile_cache, embedded, flops, loop, open_loop
 from input_pipeline import assemble, pipeline, stand_ins
 from input_pipeline.window import WindowConfig
 from sharding import distributed, mesh as mesh_lib, partition, rules as rules_lib
@@ -76,6 +76,7 @@ class Experiment:
   coordinator: str | None = None
   num_processes: int | None = None
   process_id: int | None = None
+  compile_cache: str | None = None      # XLA's on-disk cache (`compile_cache`; "": off)
 
 
 def _posttrain(epochs: float, rtc: int = 0, **kw) -> Experiment:
@@ -214,6 +215,7 @@ def closed_loop_eval(exp: Experiment) -> dict[str, float]:
 
 def main(exp: Experiment) -> dict:
   distributed.initialize(exp.coordinator, exp.num_processes, exp.process_id)
+  compile_cache.enable(exp.compile_cache)  # a resumed run loads its train step from disk
   console = Console()
   cfg = model_config(exp)
   workdir = Path(exp.workdir)
