@@ -9,8 +9,8 @@ Rows: a jitted no-op over the weights passed as an nnx.State vs as a flat list (
 flatten alone: jit hands the executable only the one buffer it reads), the same no-op handed
 all the buffers and 100 of them (the runtime's cost a buffer); then the two-call path
 (prefill, then loop) vs `Planner.plan` (one call) over the leaves as they are, `plan` from
-each packing of `Planner(pack_weights=...)` ("vectors", the default; "small": at these
-widths every weight is small; "stack"), and the `inference.prefill` + `sample_actions`
+each packing of `Planner(pack_weights=...)` ("vectors", the default; "layers"; "small": at
+these widths every weight is small; "stack"), and the `inference.prefill` + `sample_actions`
 wrappers, which split the model on every call.
 """
 
@@ -70,7 +70,7 @@ def main(a: Args) -> list[dict]:
   row = {"bench": "dispatch_plan", "layers": a.layers, "weight_buffers": len(plain.leaves),
          "two_calls_ms": median_ms(lambda: plain.sample(plain.prefill(obs, ins), key), a.calls),
          "plan_ms": median_ms(lambda: plain.plan(obs, key, ins), a.calls)}
-  for packing in ("vectors", "small", "stack"):
+  for packing in ("vectors", "layers", "small", "stack"):
     planner = inference.Planner(served, a.steps, pack_weights=packing)
     row[f"{packing}_buffers"] = len(planner.leaves)
     row[f"plan_{packing}_ms"] = median_ms(lambda: planner.plan(obs, key, ins), a.calls)

@@ -42,8 +42,9 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # `P` 31.4 ms a `plan` against 34.0 with the 1,299 leaves as they are (`P pack=none`), the
 # XLA loop (`B`) 33.5; H200 29.3 against 30.4, then in the other order 29.7 and 29.9 against
 # 31.7 and 31.9; stacking the matrices too cost +7.7 ms (each copied out before its GEMM).
-# So: `P`, `P pack=none` and `B`, traced (`trace_plan.launch` splits the host time before
-# the first kernel; no H100 trace of the packing yet). `bench_dispatch` (DISPATCH=1, on by
+# So: `P`, `P pack=none`, `P pack=layers` (the vectors stacked within each block: 806
+# buffers, and a deviceless compile as fast as unpacked, 42.7 s against 71.9 for `P`) and
+# `B`, traced (`trace_plan.launch` splits the host time before the first kernel). `bench_dispatch` (DISPATCH=1, on by
 # default) times a no-op handed all 1,299 buffers against one handed 100 (its first row).
 # XLA's exhaustive Triton tiling search (`xla_gpu_exhaustive_tiling_search=true`) needs a
 # call of its own: after other variants its compile took as long as theirs (30 s) and it
@@ -51,7 +52,7 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P" "$P pack=none" "$B"
+  set -- "$P" "$P pack=none" "$P pack=layers" "$B"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations

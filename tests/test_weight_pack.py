@@ -59,6 +59,12 @@ def test_weights_stack_per_shape_and_index_back_exactly():
   assert [(s.buffer, s.index) for s in kept.slots] == [(2, 0), (3, 0), (2, 1), (0, None),
                                                         (3, 1), (1, None)]
   np.testing.assert_array_equal(kept.unpack(kept.pack(leaves))[5], leaves[5])
+  # Groups: stacks form within a group only; the (5,) pair is split up, so both stay whole.
+  grouped = WeightPack.stack(leaves, groups=["a", "a", "a", "a", "b", "b"])
+  assert [(s.buffer, s.index) for s in grouped.slots] == [(4, 0), (0, None), (4, 1), (1, None),
+                                                           (2, None), (3, None)]
+  for got, want in zip(grouped.unpack(grouped.pack(leaves)), leaves, strict=True):
+    np.testing.assert_array_equal(got, want)
 
 
 def test_packed_planner_passes_fewer_buffers_and_plans_the_same(tiny_model, tiny_batch):
@@ -103,6 +109,17 @@ def test_packed_planner_passes_fewer_buffers_and_plans_the_same(tiny_model, tiny
   shapes = {(x.shape, x.dtype) for x, k in zip(plain.leaves, kept, strict=True) if not k}
   assert sum(kept) < len(default.leaves) <= sum(kept) + len(shapes) < len(plain.leaves)
   np.testing.assert_array_equal(default.plan(obs, jax.random.key(1), ins), got)
+  # "layers": the same, but each stack within one block, and every block's rows alike.
+  layered = inference.Planner(tiny_model, num_steps=3, pack_weights="layers")
+  assert len(default.leaves) < len(layered.leaves) < len(plain.leaves)
+  members = {}
+  for n, slot in zip(names, layered.packing.slots, strict=True):
+    members.setdefault(slot.buffer, set()).add(inference._layer(n))
+  assert all(len(m) == 1 for m in members.values())
+  rows = lambda b: [(n[len(f"blocks/{b}/"):], s.index) for n, s in
+                    zip(names, layered.packing.slots) if n.startswith(f"blocks/{b}/")]
+  assert rows(0) == rows(layers - 1) and any(i is not None for _, i in rows(0))
+  np.testing.assert_array_equal(layered.plan(obs, jax.random.key(1), ins), got)
   moved = packed.plan(dict(obs, state=obs["state"] + 1), jax.random.key(1), ins)
   assert rel_err(moved, got) > 1e-3
   with pytest.raises(ValueError, match="pack_weights='all'"):

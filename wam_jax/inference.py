@@ -86,7 +86,7 @@ STACK_KEEP = ("*/qkv/bias", "*/norm_qk/scale")
 # XLA copies each stacked matrix out before its GEMM (H200, session 32: 180 `memcpy128` an
 # Euler step, `plan` 38.1 ms against 29.3 with the matrices whole).
 MATRICES = ("*/kernel",)
-PACKINGS = ("vectors", "none", "stack", "small", "norms")
+PACKINGS = ("vectors", "none", "layers", "stack", "small", "norms")
 DEFAULT_PACKING = "vectors"
 
 
@@ -114,13 +114,17 @@ class Planner:
   (session 32, one process each: H100 31.4 against 34.0 ms; H200 29.3 against 30.4, then
   29.7 and 29.9 against 31.7 and 31.9). Its price is compile time: every layer's fusions
   read their own offsets, so they are compiled apart (`plan` 63 s instead of 31 on the H100,
-  38-56 s instead of 24-29 on the H200). "none": the leaves as they are. "stack": every
-  weight stacked (49 buffers; with `pack_keep=STACK_KEEP` 168, and 38.1 ms on that H200: see
-  `MATRICES`), "small": the weights of up to 64 Ki elements as one flat buffer per dtype
-  (463), "norms": the same with the biases whole (989). A slice XLA cannot fuse into its
-  reader costs a kernel of its own; `weight_pack` gives the deviceless counts. `pack_keep`:
-  more fnmatch patterns of weight paths that stay whole. A packing copies the packed weights
-  once, at construction (the model keeps its own).
+  38-56 s instead of 24-29 on the H200). "layers": the same, but stacked within each block
+  (806 buffers): every block reads its stacks at the same rows, so XLA compiles one block's
+  kernels for all, and the `plan` compiles as fast as unpacked (deviceless: 42.7 s against
+  40.2 unpacked and 71.9 for "vectors", the same kernels; not yet timed on a GPU). "none":
+  the leaves as they are. "stack": every weight stacked (49 buffers; with
+  `pack_keep=STACK_KEEP` 168, and 38.1 ms on that H200: see `MATRICES`), "small": the
+  weights of up to 64 Ki elements as one flat buffer per dtype (463), "norms": the same with
+  the biases whole (989). A slice XLA cannot fuse into its reader costs a kernel of its own;
+  `weight_pack` gives the deviceless counts. `pack_keep`: more fnmatch patterns of weight
+  paths that stay whole. A packing copies the packed weights once, at construction (the
+  model keeps its own).
   """
 
   def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,
@@ -137,12 +141,17 @@ class Planner:
       raise ValueError(f"pack_keep={tuple(pack_keep)!r} needs a pack_weights other than 'none'")
     self.packing: WeightPack | None = None  # where each weight lies in `leaves`
     if pack_weights != "none":
-      patterns = tuple(pack_keep) + {"norms": ("*/bias",),
-                                     "vectors": STACK_KEEP + MATRICES}.get(pack_weights, ())
-      keep = [any(fnmatch.fnmatchcase(name, p) for p in patterns) for name in _names(params)]
-      self.packing = packing = (
-          WeightPack.stack(self.leaves, keep) if pack_weights in ("stack", "vectors")
-          else WeightPack.plan(self.leaves, keep=keep))
+      names = _names(params)
+      patterns = tuple(pack_keep) + {"norms": ("*/bias",), "vectors": STACK_KEEP + MATRICES,
+                                     "layers": STACK_KEEP + MATRICES}.get(pack_weights, ())
+      keep = [any(fnmatch.fnmatchcase(name, p) for p in patterns) for name in names]
+      if pack_weights in ("stack", "vectors"):
+        packing = WeightPack.stack(self.leaves, keep)
+      elif pack_weights == "layers":
+        packing = WeightPack.stack(self.leaves, keep, [_layer(name) for name in names])
+      else:
+        packing = WeightPack.plan(self.leaves, keep=keep)
+      self.packing = packing
       if all(isinstance(x, jax.Array) for x in self.leaves):
         self.leaves = jax.jit(packing.pack)(self.leaves)
       else:  # abstract weights (deviceless compiles)
@@ -206,6 +215,13 @@ def _names(params) -> list[str]:
   Variable `.value`)."""
   return ["/".join(str(k.key) for k in path if isinstance(k, jax.tree_util.DictKey))
           for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
+
+
+def _layer(name: str) -> str:
+  """A weight's block (`blocks/3`), or "" outside the blocks: `pack_weights="layers"` stacks
+  within a block, so every block reads its stacks at the same rows."""
+  parts = name.split("/")
+  return "/".join(parts[:2]) if parts[0] == "blocks" else ""
 
 
 def _maybe_dict(x):

@@ -18,7 +18,10 @@ an H200, though, each stacked matrix was copied out before its GEMM (180 copies 
 ms a `plan`), so the Planner stacks only the vectors. The offsets are static, so each
 layer's fusions are their own, compiled (and on a device autotuned) apart from the others:
 the deviceless `plan` compile takes 65 s instead of 27 (2 cores), and on the H200 `plan`
-with its vectors stacked compiled in 38-56 s instead of 24-29 (H100: 63 s, 31). Runtime row
+with its vectors stacked compiled in 38-56 s instead of 24-29 (H100: 63 s, 31). Stacked
+within each block instead (`groups`; the Planner's "layers"), every block reads its stacks
+at the same rows, its fusions are alike again, and the deviceless compile is back to 42.7 s
+(40.2 unpacked, 71.9 stacked across blocks), for 806 buffers instead of 600. Runtime row
 indices would keep the layers' fusions alike, but XLA fuses no dynamic slice into a GEMM: it
 copies them all out in one multi-output fusion.
 
@@ -34,7 +37,7 @@ slice taken before the loop and read inside it is copied out into a loop input.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Hashable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -80,15 +83,19 @@ class WeightPack:
     return cls(tuple(slots))
 
   @classmethod
-  def stack(cls, leaves: Sequence, keep: Sequence[bool] | None = None) -> WeightPack:
-    """Leaves marked in `keep`, or of a shape and dtype no other leaf has, stay whole, in
-    order; the others go to one stack per (shape, dtype), in first-seen order, after them."""
+  def stack(cls, leaves: Sequence, keep: Sequence[bool] | None = None,
+            groups: Sequence[Hashable] | None = None) -> WeightPack:
+    """Leaves marked in `keep`, or of a shape and dtype no other leaf (of their group) has,
+    stay whole, in order; the others go to one stack per (group, shape, dtype), in
+    first-seen order, after them. `groups`: a label per leaf (default: one group)."""
     keep = [False] * len(leaves) if keep is None else list(keep)
-    groups: dict = {}
-    for i, (x, k) in enumerate(zip(leaves, keep, strict=True)):
-      groups.setdefault(("whole", i) if k else (tuple(x.shape), jnp.dtype(x.dtype)), []).append(i)
-    whole = [g[0] for g in groups.values() if len(g) == 1]
-    stacks = [g for g in groups.values() if len(g) > 1]
+    labels = [None] * len(leaves) if groups is None else list(groups)
+    members_of: dict = {}
+    for i, (x, k, g) in enumerate(zip(leaves, keep, labels, strict=True)):
+      members_of.setdefault(("whole", i) if k else (g, tuple(x.shape), jnp.dtype(x.dtype)),
+                            []).append(i)
+    whole = [m[0] for m in members_of.values() if len(m) == 1]
+    stacks = [m for m in members_of.values() if len(m) > 1]
     slots = [None] * len(leaves)
     for j, i in enumerate(sorted(whole)):
       slots[i] = _Slot(j, None, tuple(leaves[i].shape))
