@@ -182,10 +182,10 @@ reserve=$(( ${DISPATCH:-1} * 125 + nmodes * ${MODE_S:-100} + ${SERVE:-0} * ${SER
 # session 30 ran it once: about one execution in eight re-recorded a graph.
 cb=(); (( ${CB_LOG:-0} )) && cb=(bash -c 'cb_log "$@"' _)
 step $(( deadline - $(date +%s) - reserve )) "${cb[@]}" python -m experiments.bench_infer \
-  --calls ${CALLS:-40} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/results.jsonl" --variants "$@"
+  --calls ${CALLS:-50} ${BENCH_ARGS:-} "${trace[@]}" --out "$OUT/results.jsonl" --variants "$@"
 for f in "${proc_flags[@]}"; do
   with_flags "$f" -- step ${MODE_S:-100} \
-    python -m experiments.bench_infer --calls ${CALLS:-40} ${BENCH_ARGS:-} \
+    python -m experiments.bench_infer --calls ${CALLS:-50} ${BENCH_ARGS:-} \
     --out "$OUT/results.jsonl" --variants "${@:1:${MODE_N:-1}}"
 done
 # Host cost per call with the serving layout's 1,299 weight buffers (tiny widths): the no-op
