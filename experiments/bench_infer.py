@@ -9,18 +9,19 @@ variant is compiled and timed against the same weights. A variant is space-separ
 `key=value`: `unroll` (layer-scan unroll), `flow_unroll`, `serve` (the `serving.prepare`
 layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
 `instruction` (prefill with the episode's cached instruction K/V), `batch` (B copies of the
-observation: what a batching server's call of B episodes costs), `stage` (`plan` on
-inputs staged into kept buffers: `Planner(stage_inputs=True)`), `pack` (`Planner(pack_weights=...)`:
-`vectors`, the Planner's default and so every variant's without `pack`, `none`, `stack`,
-`small` or `norms`), `keep` (comma-separated weight-path patterns that stay whole: `pack_keep`),
-`loop_impl` (the config's `action_attention_impl`: `xla`, `cudnn` or `pallas`), `impl` /
-`kernel` (`attention_impl` / `attention_kernel`, e.g. `impl=xla kernel=dense` for the
-prefill), or an `xla_*` compiler option for that compile. Reports
-p50/p99 over `--calls` timed calls after warm-up, each blocked on, next to its floors: weight
-bytes over the measured copy bandwidth and FLOPs over the measured matmul rate. `--trace`
-profiles each variant and adds device busy time, idle gaps, the top kernels and host events.
-Every program is run as `inference.Planner` runs it (weights as a flat list of arrays);
-`plan_ms` is prefill + loop as one program, what a control loop pays per chunk.
+observation: what a batching server's call of B episodes costs), `stage` (`plan` on inputs
+staged into kept buffers: `Planner(stage_inputs=True)`), `pack`
+(`Planner(pack_weights=...)`: `vectors`, the Planner's default and so every variant's
+without `pack`, `none`, `layers`, `stack`, `small` or `norms`), `keep` (comma-separated
+weight-path patterns that stay whole: `pack_keep`), `loop_impl` (the config's
+`action_attention_impl`: `xla`, `cudnn` or `pallas`), `impl` / `kernel` (`attention_impl` /
+`attention_kernel`, e.g. `impl=xla kernel=dense` for the prefill), or an `xla_*` compiler
+option for that compile. Reports p50/p99 over `--calls` timed calls after warm-up, each
+blocked on, next to its floors: weight bytes over the measured copy bandwidth and FLOPs over
+the measured matmul rate. `--trace` profiles each variant and adds device busy time, idle
+gaps, the top kernels and host events. Every program is run as `inference.Planner` runs it
+(weights as a flat list of arrays); `plan_ms` is prefill + loop as one program, what a
+control loop pays per chunk.
 """
 
 from __future__ import annotations

@@ -36,19 +36,20 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
 # The card's XLA target description, for deviceless kernel counts (experiments/targets/).
 python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
-# Variants are the script's arguments. By default, in order of what they can decide. `P` is
-# `wam-5b-serve` as `Planner` runs it: the Pallas loop, key splits 6,11, its vectors stacked
-# (`pack_weights="vectors"`, 600 buffers). Session 32, `--plan_only`, one process each: H100
-# `P` 31.4 ms a `plan` against 34.0 with the 1,299 leaves as they are (`P pack=none`), the
-# XLA loop (`B`) 33.5; H200 29.3 against 30.4, then in the other order 29.7 and 29.9 against
-# 31.7 and 31.9; stacking the matrices too cost +7.7 ms (each copied out before its GEMM).
-# So: `P`, `P pack=none`, `P pack=layers` (the vectors stacked within each block: 806
-# buffers, and a deviceless compile as fast as unpacked, 42.7 s against 71.9 for `P`) and
-# `B`, traced (`trace_plan.launch` splits the host time before the first kernel). `bench_dispatch` (DISPATCH=1, on by
-# default) times a no-op handed all 1,299 buffers against one handed 100 (its first row).
-# XLA's exhaustive Triton tiling search (`xla_gpu_exhaustive_tiling_search=true`) needs a
-# call of its own: after other variants its compile took as long as theirs (30 s) and it
-# timed +0.8 ms, most likely from the in-process autotuning results of the variants before.
+# Variants are the script's arguments. By default, in order of what they can decide. `P`
+# is `wam-5b-serve` as `Planner` runs it: the Pallas loop, key splits 6,11, its vectors
+# stacked (`pack_weights="vectors"`, 600 buffers). Session 32, `--plan_only`, one process
+# each: H100 `P` 31.4 ms a `plan` against 34.0 with the 1,299 leaves as they are (`P
+# pack=none`), the XLA loop (`B`) 33.5; H200 29.3 against 30.4, then in the other order
+# 29.7 and 29.9 against 31.7 and 31.9; stacking the matrices too cost +7.7 ms (each copied
+# out before its GEMM). So: `P`, `P pack=none`, `P pack=layers` (the vectors stacked
+# within each block: 806 buffers, and a deviceless compile as fast as unpacked, 42.7 s
+# against 71.9 for `P`) and `B`, traced (`trace_plan.launch` splits the host time before
+# the first kernel). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all
+# 1,299 buffers against one handed 100 (its first row). XLA's exhaustive Triton tiling
+# search (`xla_gpu_exhaustive_tiling_search=true`) needs a call of its own: after other
+# variants its compile took as long as theirs (30 s) and it timed +0.8 ms, most likely
+# from the in-process autotuning results of the variants before.
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"

@@ -10,6 +10,7 @@ import pytest
 
 from experiments import compile_cache
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # A fresh process plans a chunk with the tiny model's Planner, its compiles counted by
 # jax's monitoring events, and prints the counts and the chunk's sum.
 PROGRAM = """
@@ -35,7 +36,7 @@ print(json.dumps({"dir": directory, "hits": count("cache_hits"),
 
 def run(directory: str) -> dict:
   env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
-  env.update(JAX_PLATFORMS="cpu", PYTHONPATH=os.getcwd())
+  env.update(JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
   out = subprocess.run([sys.executable, "-c", PROGRAM, directory], env=env, check=True,
                        capture_output=True, text=True, timeout=300).stdout
   return json.loads(out.strip().splitlines()[-1])
