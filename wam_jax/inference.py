@@ -145,13 +145,10 @@ class Planner:
       patterns = tuple(pack_keep) + {"norms": ("*/bias",), "vectors": STACK_KEEP + MATRICES,
                                      "layers": STACK_KEEP + MATRICES}.get(pack_weights, ())
       keep = [any(fnmatch.fnmatchcase(name, p) for p in patterns) for name in names]
-      if pack_weights in ("stack", "vectors"):
-        packing = WeightPack.stack(self.leaves, keep)
-      elif pack_weights == "layers":
-        packing = WeightPack.stack(self.leaves, keep, [_layer(name) for name in names])
-      else:
-        packing = WeightPack.plan(self.leaves, keep=keep)
-      self.packing = packing
+      groups = [_layer(name) for name in names] if pack_weights == "layers" else None
+      self.packing = packing = (
+          WeightPack.plan(self.leaves, keep=keep) if pack_weights in ("small", "norms")
+          else WeightPack.stack(self.leaves, keep, groups))
       if all(isinstance(x, jax.Array) for x in self.leaves):
         self.leaves = jax.jit(packing.pack)(self.leaves)
       else:  # abstract weights (deviceless compiles)
