@@ -70,7 +70,7 @@ def pct(xs, q):
 
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
                 "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits", "max_block", "merge",
-                "own", "fused", "gelu", "norm", "rsplits", "xla_*")
+                "own", "fused", "gelu", "norm", "gemm", "gblocks", "rsplits", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -115,6 +115,11 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["action_gelu_kernel"] = bool(int(value))
     elif key == "norm":  # 1: q|k|v and cross q GEMMs leave their norms to attention (`row_gemm`)
       overrides["action_norm_kernel"] = bool(int(value))
+    elif key == "gemm":  # the loop GEMMs run by `row_gemm.linear`: "all" or "qkv,o,..."
+      overrides["action_gemm_kernel"] = (configs.ACTION_GEMMS if value == "all"
+                                         else tuple(value.split(",")))
+    elif key == "gblocks":  # their tiling: "block_n,block_k,warps,stages,programs"
+      overrides["action_gemm_blocks"] = tuple(int(v) for v in value.split(","))
     elif key == "rsplits":  # their split-K GEMMs' splits: "o,cross,ffn"
       overrides["action_residual_splits"] = tuple(int(v) for v in value.split(","))
     else:

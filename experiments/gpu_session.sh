@@ -2,9 +2,9 @@
 # One device call's worth of GPU benchmarks, most important first; each step starts only if
 # its time budget still fits inside the call. Results: $OUT/results.jsonl (one line a result,
 # each with its bench's fields), logs: $OUT/session.log. With no settings it runs the default
-# variants below, traced, then `bench_dispatch`; the optional probes
-# (VLOG, THUNKS, DECODE, GELU, SEPARATE, MAX_MODES, SERVE, CB_LOG) are off unless set;
-# DISPATCH is on unless DISPATCH=0.
+# variants below, traced, then `bench_dispatch`; the optional probes (LOOP_GEMM, VLOG,
+# THUNKS, DECODE, GELU, SEPARATE, MAX_MODES, SERVE, CB_LOG) are off unless set; DISPATCH is
+# on unless DISPATCH=0.
 #   bash experiments/gpu_session.sh [VARIANT ...]   (on the device, with wheels/ carried)
 # wheels/ (gitignored; the device image lacks tyro), fetched here once:
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 \
@@ -36,24 +36,25 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader
 # The card's XLA target description, for deviceless kernel counts (experiments/targets/).
 python -c "import jax; from jax._src.lib import xla_client as xc
 print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_config.txtpb" 2>/dev/null
-# Variants are the script's arguments. By default, in order of what they can decide. `P`
-# is `wam-5b-serve` as `Planner` runs it: the Pallas loop, key splits 6,11, its vectors
-# stacked (`pack_weights="vectors"`, 600 buffers). Session 32, `--plan_only`, one process
-# each: H100 `P` 31.4 ms a `plan` against 34.0 with the 1,299 leaves as they are (`P
-# pack=none`), the XLA loop (`B`) 33.5; H200 29.3 against 30.4, then in the other order
-# 29.7 and 29.9 against 31.7 and 31.9; stacking the matrices too cost +7.7 ms (each copied
-# out before its GEMM). So: `P`, `P pack=none`, `P pack=layers` (the vectors stacked
-# within each block: 806 buffers, and a deviceless compile as fast as unpacked, 42.7 s
-# against 71.9 for `P`) and `B`, traced (`trace_plan.launch` splits the host time before
-# the first kernel). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all
-# 1,299 buffers against one handed 100 (its first row). XLA's exhaustive Triton tiling
-# search (`xla_gpu_exhaustive_tiling_search=true`) needs a call of its own: after other
-# variants its compile took as long as theirs (30 s) and it timed +0.8 ms, most likely
-# from the in-process autotuning results of the variants before.
+# Variants are the script's arguments. By default, in order of what they can decide. `P` is
+# `wam-5b-serve` as `Planner` runs it: the Pallas loop, key splits 6,11, its vectors stacked
+# (`pack_weights="vectors"`, 600 buffers). Session 32, `--plan_only`, one process each: H100
+# `P` 31.4 ms a `plan` against 34.0 with the 1,299 leaves as they are (`P pack=none`), the
+# XLA loop (`B`) 33.5; H200 29.3 against 30.4, then in the other order 29.7 and 29.9 against
+# 31.7 and 31.9; stacking the matrices too cost +7.7 ms (each copied out before its GEMM).
+# Session 33: `P pack=layers` (806 buffers) 31.5 against 30.7 on an H100, compile 19.5 s
+# against 34.8; `P gemm=all` (the loop GEMMs in Pallas) 32.4 against 28.9 on an H200. So:
+# `P`, `P pack=none` and `B`, traced (`trace_plan.launch` splits the host time before the
+# first kernel). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all 1,299
+# buffers against one handed 100 (its first row). XLA's exhaustive Triton tiling search
+# (`xla_gpu_exhaustive_tiling_search=true`) needs a call of its own: after other variants
+# its compile took as long as theirs (30 s) and it timed +0.8 ms, most likely from the in-
+# process autotuning results of the variants before; alone (session 33, H200) its process
+# did not finish within 330 s, so it is no serving option.
 if (( $# == 0 )); then
   B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P" "$P pack=none" "$P pack=layers" "$B"
+  set -- "$P" "$P pack=none" "$B"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations
@@ -150,6 +151,10 @@ cmd_buffer_log() {  # cmd_buffer_log VARIANT
     --calls ${VLOG_CALLS:-4} ${BENCH_ARGS:-} --variants "$1"
 }
 export -f cb_summary cb_log cmd_buffer_log
+# The loop's six GEMMs a layer on cold weights, XLA against Pallas tilings and weight layouts
+# (LOOP_GEMM=1, LOOP_GEMM_S seconds, 150 by default; first, as it decides what to build).
+(( ${LOOP_GEMM:-0} )) && step ${LOOP_GEMM_S:-150} python -m experiments.bench_loop_gemm \
+  --out "$OUT/results.jsonl" ${LOOP_GEMM_ARGS:-}
 if (( ${VLOG:-0} )); then
   for f in "" "${separate[@]}"; do
     echo "--- XLA_FLAGS +$f"

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from experiments import bench_infer, bench_train, flops
+from experiments import bench_infer, bench_loop_gemm, bench_train, flops
 from wam_jax import configs
 
 
@@ -102,8 +102,33 @@ def test_variant_parsing():
   assert bench_infer.parse_variant("fused=1 gelu=1 rsplits=8,8,16")[0] == {
       "action_fused_residual": True, "action_gelu_kernel": True,
       "action_residual_splits": (8, 8, 16)}
+  assert bench_infer.parse_variant("gemm=qkv,o gblocks=32,64,4,6,128")[0] == {
+      "action_gemm_kernel": ("qkv", "o"), "action_gemm_blocks": (32, 64, 4, 6, 128)}
+  assert bench_infer.parse_variant("gemm=all")[0]["action_gemm_kernel"] == configs.ACTION_GEMMS
   with pytest.raises(ValueError, match="unknown variant key"):
     bench_infer.parse_variant("unrol=3")
+
+
+def test_loop_gemm_bench_agrees_across_layouts_and_kernels():
+  """The loop-GEMM bench on a 1/16-width layer (CPU, Pallas interpreted): every variant's
+  pass equals the first's to bf16 rounding (the transposed weights and the split Pallas
+  GEMM compute the same chain), a mask runs only some GEMMs in Pallas, and bad variants are
+  refused by name."""
+  rows = bench_loop_gemm.main(bench_loop_gemm.Args(
+      variants=("xla", "xla_t", "pallas:bn=16,bk=64,st=3,progs=32",
+                "pallas:bn=16,bk=64,t=1,only=1", "norms"),
+      layers=2, scale=16, steps=(1, 2), calls=1, interpret=True))
+  assert [r["variant"] for r in rows][0] == "xla" and "error" not in str(rows)
+  for r in rows[1:4]:
+    assert r["out_max"] > 1.0 and r["max_dev_vs_first"] <= 0.05 * r["out_max"], r
+  assert rows[0]["layer_mb"] == round(sum(2 * i * n + 4 * n for _, i, n in
+                                          bench_loop_gemm.shapes(16)) / 1e6, 1)
+  assert rows[4]["us_per_kernel"] == pytest.approx(rows[4]["us_per_layer"] / 12, abs=0.01)
+  assert "max_dev_vs_first" not in rows[4]
+  with pytest.raises(ValueError, match="unknown implementation"):
+    bench_loop_gemm.parse("triton:bn=16")
+  with pytest.raises(ValueError, match="not understood"):
+    bench_loop_gemm.parse("xla:bn=16")
 
 
 @pytest.mark.slow

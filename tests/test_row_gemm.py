@@ -133,3 +133,58 @@ def test_fused_action_velocity_with_the_norm_kernel_equals_unfused():
                                     action_norm_kernel=True)
   h = jnp.zeros((2 * model.config.action_horizon, model.config.action_dim))
   assert row_gemm.fitting_blocks(h, served.blocks[0].action.self_attn.qkv.kernel[...], 3)
+
+
+@pytest.mark.parametrize("transposed,splits", [(False, 1), (True, 1), (False, 2), (True, 4)])
+def test_linear_gemm_in_both_weight_layouts_and_split(transposed, splits):
+  """x @ W + b from [I, N] or [N, I] weights, whole or split over the input width; and a
+  wrong layout (the weight not transposed) fails the comparison."""
+  x, w, b = _inputs(32, 256, 64)
+  want = jnp.dot(x, w, precision="highest") + b
+  kernel = w.T if transposed else w
+  got = row_gemm.linear_gemm(x, kernel, b, jnp.float32, transposed=transposed, splits=splits,
+                             block_n=16, block_k=64, interpret=True)
+  assert got.shape == (32, 64) and got.dtype == jnp.float32
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  if transposed:
+    sq = jax.random.normal(jax.random.key(3), (64, 64))  # a square weight read the other way
+    wrong = row_gemm.linear_gemm(x[:, :64], sq, None, jnp.float32, transposed=True,
+                                 block_n=16, block_k=32, interpret=True)
+    assert float(jnp.abs(wrong - x[:, :64] @ sq).max()) > 1e-2
+  with pytest.raises(ValueError, match="3 splits"):
+    row_gemm.linear_gemm(x, kernel, b, jnp.float32, transposed=transposed, splits=3,
+                         block_n=16, block_k=64, interpret=True)
+
+
+def test_linear_is_linears_math_and_falls_back_where_tiles_do_not_fit():
+  """`row_gemm.linear` over [B, L, I] equals x @ W + b (split where N is narrow: 64 / 16
+  columns give 4 programs, so 256 / 64 splits it 4 ways); 256 rows fall back to `Linear`'s
+  jnp math exactly."""
+  x, w, b = _inputs(32, 256, 64)
+  assert row_gemm.splits_for(256, 64, 16, 64, programs=16) == 4
+  assert row_gemm.splits_for(256, 64, 16, 64, programs=0) == 1
+  got = row_gemm.linear(x.reshape(2, 16, 256), w, b, jnp.float32, block_n=16, block_k=64,
+                        programs=16)
+  assert got.shape == (2, 16, 64)
+  np.testing.assert_allclose(got.reshape(32, 64), jnp.dot(x, w, precision="highest") + b,
+                             rtol=1e-5, atol=1e-5)
+  tall = jnp.tile(x, (8, 1))
+  np.testing.assert_array_equal(row_gemm.linear(tall, w, b, jnp.float32),
+                                layers.affine(tall, w, b, "float32"))
+
+
+def test_the_gemm_kernel_names_the_loops_gemms():
+  with pytest.raises(ValueError, match="names \\['fc9'\\]"):
+    configs.get("tiny", action_gemm_kernel=("qkv", "fc9"))
+  with pytest.raises(ValueError, match="unfused action block"):
+    configs.get("tiny", action_gemm_kernel=("qkv",), action_fused_residual=True)
+
+
+def test_action_velocity_with_the_gemm_kernel_equals_xlas():
+  """Every loop GEMM through `row_gemm.linear` (interpreted; the tiny model's 64 rows fit
+  its tiles, o's 128 -> 64 splits in two): the action velocity equals the XLA composition
+  (fp32) in both layouts."""
+  model = _model("float32", "pallas")
+  h = jnp.zeros((2 * model.config.action_horizon, model.config.action_dim))
+  assert row_gemm.fitting_blocks(h, model.blocks.action.ffn.fc1.kernel[...][0], 1, 32, 64)
+  velocity_in_both_layouts(model, 1e-5, action_gemm_kernel=configs.ACTION_GEMMS)

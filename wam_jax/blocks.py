@@ -13,6 +13,8 @@ D width, H heads, K head dim, F FFN width.
 from __future__ import annotations
 
 import dataclasses
+import functools
+from collections.abc import Mapping
 
 import numpy as np
 import jax
@@ -69,8 +71,8 @@ class Attention(nnx.Module):
     b, l, _ = x_BLI.shape
     return axes.constrain(x_BLI.reshape(b, l, -1, self.head_dim), HEADS)
 
-  def query(self, x_BLD: jax.Array) -> jax.Array:
-    return self._heads(self.norm_q(self.q(x_BLD)))
+  def query(self, x_BLD: jax.Array, gemm: layers.Gemm | None = None) -> jax.Array:
+    return self._heads(self.norm_q(self.q(x_BLD, gemm)))
 
   def key_value(self, x_BLD: jax.Array) -> tuple[jax.Array, jax.Array]:
     if self.kv is None and self.k is None:
@@ -88,7 +90,8 @@ class Attention(nnx.Module):
     """`key_value_heads` of one k|v projection's output [B, L, 2I] (k first)."""
     return self.key_value_heads(*jnp.split(kv_BLJ, 2, axis=-1))
 
-  def query_key_value(self, x_BLD: jax.Array, joint: bool = False):
+  def query_key_value(self, x_BLD: jax.Array, joint: bool = False,
+                      gemm: layers.Gemm | None = None):
     """Self-attention q, k, v [B, L, H, K], q and k normed.
 
     `joint`: (qk [B, L, 2, H, K], v) — q and k as one array, and v as a
@@ -97,12 +100,12 @@ class Attention(nnx.Module):
     """
     b, l, _ = x_BLD.shape
     if self.qkv is None:
-      q, k, v = self.q(x_BLD), self.k(x_BLD), self.v(x_BLD)
+      q, k, v = self.q(x_BLD, gemm), self.k(x_BLD, gemm), self.v(x_BLD, gemm)
       if not joint:
         return self._heads(self.norm_q(q)), self._heads(self.norm_k(k)), self._heads(v)
       qk = jnp.stack([self.norm_q(q), self.norm_k(k)], axis=2)
       return qk.reshape(b, l, 2, -1, self.head_dim), self._heads(v)
-    y = self.qkv.project(x_BLD)
+    y = self.qkv.project(x_BLD, gemm)
     inner = self.qkv.sizes[0]
     qk = self.norm_qk(y[..., :2 * inner].reshape(b, l, 2, inner))
     if joint:
@@ -110,9 +113,9 @@ class Attention(nnx.Module):
               (y.reshape(b, l, 3, -1, self.head_dim), 2))
     return self._heads(qk[:, :, 0]), self._heads(qk[:, :, 1]), self._heads(y[..., 2 * inner:])
 
-  def out(self, o_BLHK: jax.Array) -> jax.Array:
+  def out(self, o_BLHK: jax.Array, gemm: layers.Gemm | None = None) -> jax.Array:
     b, l = o_BLHK.shape[:2]
-    return self.o(o_BLHK.reshape(b, l, -1))
+    return self.o(o_BLHK.reshape(b, l, -1), gemm)
 
 
 class DiTBlock(nnx.Module):
@@ -148,16 +151,17 @@ class DiTBlock(nnx.Module):
     return self.cross_attn.key_value(ctx_BCD)
 
   def finish(self, x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_len, implementation=None,
-             decode=None):
+             decode=None, gemms: Mapping[str, layers.Gemm] | None = None):
     """Everything after the self-attention core: o-proj, cross-attention, FFN (`decode`: the
-    Pallas cross-attention's kernel settings)."""
-    x = x_BLD + layers.gate(self.self_attn.out(o_BLHK), mod[2])
-    q = self.cross_attn.query(self.norm3(x))
+    Pallas cross-attention's kernel settings; `gemms`: other GEMMs by `ACTION_GEMMS` name)."""
+    g = (gemms or {}).get
+    x = x_BLD + layers.gate(self.self_attn.out(o_BLHK, g("o")), mod[2])
+    q = self.cross_attn.query(self.norm3(x), g("cross_q"))
     c = attention.cross_attention(q, ctx_k, ctx_v, ctx_len, implementation, decode)
-    x = x + self.cross_attn.out(c).astype(jnp.float32)
-    h = self.ffn.fc1(layers.adaln(x, mod[3], mod[4], self.eps))
+    x = x + self.cross_attn.out(c, g("cross_o")).astype(jnp.float32)
+    h = self.ffn.fc1(layers.adaln(x, mod[3], mod[4], self.eps), g("ffn_up"))
     h = axes.constrain(layers.gelu_tanh(h), (axes.BATCH, axes.SEQ, axes.MLP))
-    x = x + layers.gate(self.ffn.fc2(h), mod[5])
+    x = x + layers.gate(self.ffn.fc2(h, g("ffn_down")), mod[5])
     return axes.constrain(x, ACT)
 
 
@@ -221,14 +225,25 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
   """
   mod = block.mod(action.e0)
   h = layers.adaln(x_a, mod[0], mod[1], block.eps)
-  o, slots_kv = _action_self_attention(block, h, action, slots_kv, cfg)
+  gemms = action_gemms(cfg)
+  o, slots_kv = _action_self_attention(block, h, action, slots_kv, cfg, gemms.get("qkv"))
   impl = cfg.action_attention_impl or cfg.attention_impl
   x_a = block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
-                     cfg.decode_kernel(1))
+                     cfg.decode_kernel(1), gemms)
   return x_a, slots_kv
 
 
-def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg: ModelConfig):
+def action_gemms(cfg: ModelConfig) -> dict[str, layers.Gemm]:
+  """The action loop's GEMMs that `cfg.action_gemm_kernel` names, as `row_gemm.linear` with
+  `cfg.action_gemm_blocks`; the others stay XLA's."""
+  bn, bk, warps, stages, programs = cfg.action_gemm_blocks
+  gemm = functools.partial(row_gemm.linear, block_n=bn, block_k=bk, num_warps=warps,
+                           num_stages=stages, programs=programs)
+  return {name: gemm for name in cfg.action_gemm_kernel}
+
+
+def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg: ModelConfig,
+                           gemm: layers.Gemm | None = None):
   """Self-attention of the adaLN'd action tokens `h_BLD` over the cached prefix and
   themselves: (o [B, L, H, K], the carried K/V)."""
   n_prefix = 4 * cfg.tokens_per_frame
@@ -237,7 +252,7 @@ def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg
   k_layout = attention.prefill_layout(cfg.tokens_per_frame) + q_layout
   impl = cfg.action_attention_impl or cfg.attention_impl
   if cfg.action_kv_slots:
-    q, k, v = block.self_attn.query_key_value(h_BLD)
+    q, k, v = block.self_attn.query_key_value(h_BLD, gemm=gemm)
     q, k = rope.apply(q, action.cos, action.sin), rope.apply(k, action.cos, action.sin)
     write = lambda slots, x: jax.lax.dynamic_update_slice_in_dim(slots, x.astype(slots.dtype),
                                                                  n_prefix, axis=1)
@@ -256,7 +271,7 @@ def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg
     y, (q_norm, k_norm) = normed
     q, own_kv, norms = (y, 0), ((y, 1), (y, 2)), (q_norm, k_norm)
   else:
-    qk, v_src = attn.query_key_value(h_BLD, joint=True)
+    qk, v_src = attn.query_key_value(h_BLD, joint=True, gemm=gemm)
     q, own_kv, norms = (qk, 0), ((qk, 1), v_src), (None, None)
   prefix = tuple(x.astype(q[0].dtype) for x in slots_kv)
   o = attention.cached_attention(q, prefix, own_kv, impl, rope=(action.cos, action.sin),

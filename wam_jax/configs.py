@@ -13,6 +13,8 @@ from typing import Literal
 
 AttentionKernel = Literal["groups", "dense"]
 RematPolicy = Literal["none", "full", "dots", "dots_no_batch"]
+# The action loop's GEMMs a layer, in order (`action_gemm_kernel`).
+ACTION_GEMMS = ("qkv", "o", "cross_q", "cross_o", "ffn_up", "ffn_down")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,6 +100,15 @@ class ModelConfig:
   # (`row_gemm.norm_gemm`), 2 kernels per layer and step fewer (deviceless; H200: +0.7 to
   # +1.6 ms). So fewer kernels alone does not pay: all five stay off by default.
   action_norm_kernel: bool = False
+  # The action loop's GEMMs (`ACTION_GEMMS` names) that run as Pallas GEMMs
+  # (`row_gemm.linear`) with these (block_n, block_k, warps, stages, programs). Off: the
+  # kernels match XLA's (H200 trace, session 33: q|k|v 9.6 us against 10.0, the rest 3.0-5.6
+  # against 3.0-4.8), but XLA fuses neither their split sums nor the attention layouts into
+  # them, so a layer gains ~4 kernels and `plan` takes 32.4 ms against 28.9 (all six) or 31.2
+  # (q|k|v, o and the FFN). On cold weights alone (`experiments/bench_loop_gemm.py`) the
+  # six took 33.5 and 39.7 us a layer in two processes, XLA 38.6 and 36.7.
+  action_gemm_kernel: tuple[str, ...] = ()
+  action_gemm_blocks: tuple[int, int, int, int, int] = (32, 64, 4, 6, 128)
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
@@ -129,6 +140,16 @@ class ModelConfig:
       raise ValueError(f"{self.name}: action_norm_kernel leaves the q/k norms to the Pallas "
                        "decode kernel inside the fused action block (set "
                        "action_attention_impl='pallas' and action_fused_residual too)")
+    unknown = set(self.action_gemm_kernel) - set(ACTION_GEMMS)
+    if unknown:
+      raise ValueError(f"{self.name}: action_gemm_kernel names {sorted(unknown)}: expected "
+                       f"some of {', '.join(ACTION_GEMMS)}")
+    if self.action_gemm_kernel and self.action_fused_residual:
+      raise ValueError(f"{self.name}: action_gemm_kernel is for the unfused action block "
+                       "(the fused one runs its own split-K GEMMs)")
+    if len(self.action_gemm_blocks) != 5 or min(self.action_gemm_blocks) < 1:
+      raise ValueError(f"{self.name}: action_gemm_blocks={self.action_gemm_blocks} (block_n, "
+                       "block_k, warps, stages, programs), each >= 1")
     if len(self.decode_splits) != 2 or min(self.decode_splits) < 1:
       raise ValueError(f"{self.name}: decode_splits={self.decode_splits} (self, cross), each >= 1")
     for field in ("align_source_block", "align_target_block", "student_block"):

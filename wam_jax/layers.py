@@ -8,7 +8,7 @@ fp32. Every parameter carries its logical axis names in the `logical` metadata f
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +33,19 @@ def modulation_init(dim: int) -> Init:
   return init
 
 
+# x, kernel [in, out], bias or None, compute dtype -> x @ kernel + bias: another GEMM for
+# `Linear` to run (`wam_jax.row_gemm.linear`, for a decode step's few rows).
+Gemm = Callable[[jax.Array, jax.Array, jax.Array | None, str], jax.Array]
+
+
+def affine(x, kernel, bias, dtype, gemm: Gemm | None = None) -> jax.Array:
+  """x @ kernel + bias in `dtype` (XLA's GEMM, or `gemm`)."""
+  if gemm is not None:
+    return gemm(x, kernel, bias, dtype)
+  y = jnp.dot(x.astype(dtype), kernel.astype(dtype))
+  return y if bias is None else y + bias.astype(dtype)
+
+
 class Linear(nnx.Module):
   """y = x @ kernel + bias with kernel [in, out] (PyTorch's weight transposed)."""
 
@@ -43,11 +56,9 @@ class Linear(nnx.Module):
     self.bias = param(rngs, jax.nn.initializers.zeros, (dout,), names[1:]) if bias else None
     self.dtype = dtype
 
-  def __call__(self, x: jax.Array) -> jax.Array:
-    y = jnp.dot(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
-    if self.bias is not None:
-      y = y + self.bias[...].astype(self.dtype)
-    return y
+  def __call__(self, x: jax.Array, gemm: Gemm | None = None) -> jax.Array:
+    return affine(x, self.kernel[...], None if self.bias is None else self.bias[...],
+                  self.dtype, gemm)
 
 
 class FusedLinear(nnx.Module):
@@ -68,12 +79,10 @@ class FusedLinear(nnx.Module):
     self.sizes = tuple(p.kernel.shape[-1] for p in parts)
     self.dtype = parts[0].dtype
 
-  def project(self, x: jax.Array) -> jax.Array:
+  def project(self, x: jax.Array, gemm: Gemm | None = None) -> jax.Array:
     """The joint output [..., sum(sizes)], unsplit."""
-    y = jnp.dot(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
-    if self.bias is not None:
-      y = y + self.bias[...].astype(self.dtype)
-    return y
+    return affine(x, self.kernel[...], None if self.bias is None else self.bias[...],
+                  self.dtype, gemm)
 
   def __call__(self, x: jax.Array) -> tuple[jax.Array, ...]:
     y = self.project(x)

@@ -13,9 +13,12 @@ whole input width with pipelined loads, and the epilogue runs before the one sto
   RMSNorm spans all heads (Wan's qk-norm), wider than any tile, so the norm itself is left
   to the attention kernel that reads q and k anyway (`decode_attention.RowNorm`), which
   sums the tiles' partial sums: [planes, tiles, rows], a few KB.
+* `linear_gemm`: bias only, either weight layout, the input width optionally split over a
+  second grid axis (`linear`: any of the loop's six GEMMs, `action_gemm_kernel`).
 
-Timed (H200, session 28, per `plan` of 10 steps): `gelu_gemm` within +-0.3 ms, `norm_gemm`
-+0.7 to +1.6 ms; both stay off by default.
+Timed (H200, per `plan` of 10 steps): `gelu_gemm` within +-0.3 ms, `norm_gemm` +0.7 to
++1.6 ms (session 28), `linear` for all six GEMMs +3.4 ms (session 33: as fast as XLA's
+kernels, but each brings kernels XLA would have fused into its own); all stay off.
 
 Inference only (no backward). Letters: M rows (batch x tokens), I input width, N output
 width, G planes (q|k|v: 3), P tiles per plane (padded to a power of two), D a plane's width.
@@ -76,16 +79,22 @@ def supports(x_MI, kernel_IN, block_n: int, block_k: int, planes: int = 1) -> st
   return None
 
 
-def _accumulate(x_ref, w_ref, b_ref, block_k: int) -> jax.Array:
-  """One [M, block_n] output tile in fp32: the input width in `block_k` steps, plus bias."""
+def _accumulate(x_ref, w_ref, b_ref, block_k: int, transposed: bool = False) -> jax.Array:
+  """One [M, block_n] output tile in fp32: the input width in `block_k` steps, plus bias.
+  `transposed`: the weight block is [block_n, I], each output column's weights contiguous."""
   m, i = x_ref.shape
+  n = w_ref.shape[0 if transposed else 1]
 
   def step(k, acc_MN):
     x_MK = x_ref[:, pl.ds(k * block_k, block_k)]
+    if transposed:
+      w_NK = w_ref[:, pl.ds(k * block_k, block_k)]
+      return acc_MN + jax.lax.dot_general(x_MK, w_NK, (((1,), (1,)), ((), ())),
+                                          preferred_element_type=jnp.float32)
     w_KN = w_ref[pl.ds(k * block_k, block_k), :]
     return acc_MN + jnp.dot(x_MK, w_KN, preferred_element_type=jnp.float32)
 
-  acc_MN = jax.lax.fori_loop(0, i // block_k, step, jnp.zeros((m, w_ref.shape[-1]), jnp.float32))
+  acc_MN = jax.lax.fori_loop(0, i // block_k, step, jnp.zeros((m, n), jnp.float32))
   return acc_MN if b_ref is None else acc_MN + b_ref[...].astype(jnp.float32)[None]
 
 
@@ -101,6 +110,12 @@ def _norm_kernel(*refs, block_k: int, bias: bool):
   y_MN = _accumulate(x_ref, w_ref, b_ref, block_k).astype(o_ref.dtype)
   o_ref[...] = y_MN
   s_ref[...] = jnp.sum(jnp.square(y_MN.astype(jnp.float32)), axis=1)
+
+
+def _linear_kernel(*refs, block_k: int, bias: bool, transposed: bool):
+  x_ref, w_ref, *rest = refs
+  b_ref, o_ref = rest if bias else (None, *rest)
+  o_ref[...] = _accumulate(x_ref, w_ref, b_ref, block_k, transposed).astype(o_ref.dtype)
 
 
 def _call(kernel, name, x_MI, kernel_IN, bias_N, dtype, out_specs, out_shape, *, block_n,
@@ -152,6 +167,45 @@ def norm_gemm(x_MI, kernel_IN, bias_N, dtype, planes: int, *, block_n: int = 32,
                num_stages=num_stages, interpret=interpret)
 
 
+def linear_gemm(x_MI, kernel, bias_N, dtype, *, transposed: bool = False, splits: int = 1,
+                block_n: int = 32, block_k: int = 128, num_warps: int = 4, num_stages: int = 3,
+                interpret: bool = False) -> jax.Array:
+  """x @ W + b: [M, N] `dtype`. `kernel` is [I, N], or with `transposed` [N, I] (each output
+  column's weights contiguous, as a decode GEMV streams them). `splits` > 1 splits the
+  input width over a second grid axis (more programs where N is narrow) into fp32 partials
+  [splits, M, N], summed in XLA with the bias."""
+  i, n = kernel.shape[::-1] if transposed else kernel.shape
+  kernel_IN = jax.ShapeDtypeStruct((i, n), kernel.dtype)  # `supports` reads shapes only
+  why = supports(x_MI, kernel_IN, block_n, block_k) or (
+      None if i % (splits * block_k) == 0 else
+      f"input width {i} is not a multiple of {splits} splits x block_k {block_k}")
+  if why:
+    raise ValueError(f"linear_gemm: {why}")
+  m, part = x_MI.shape[0], i // splits
+  w_block, w_index = (((block_n, part), lambda j, s: (j, s)) if transposed
+                      else ((part, block_n), lambda j, s: (s, j)))
+  in_specs = [pl.BlockSpec((m, part), lambda j, s: (0, s)), pl.BlockSpec(w_block, w_index)]
+  args = [x_MI.astype(dtype), kernel.astype(dtype)]
+  fused_bias = bias_N is not None and splits == 1
+  if fused_bias:
+    in_specs.append(pl.BlockSpec((block_n,), lambda j, s: (j,)))
+    args.append(bias_N)
+  out_dtype = dtype if splits == 1 else jnp.float32
+  y = pl.pallas_call(
+      functools.partial(_linear_kernel, block_k=block_k, bias=fused_bias,
+                        transposed=transposed),
+      grid=(n // block_n, splits), in_specs=in_specs,
+      out_specs=pl.BlockSpec((None, m, block_n), lambda j, s: (s, 0, j)),
+      out_shape=jax.ShapeDtypeStruct((splits, m, n), out_dtype), interpret=interpret,
+      name="linear_gemm",
+      compiler_params=plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages),
+  )(*args)
+  if splits == 1:
+    return y[0]
+  y = y.sum(0)
+  return (y if bias_N is None else y + bias_N.astype(jnp.float32)).astype(dtype)
+
+
 def tile(n: int, most: int) -> int:
   """The largest power-of-two block from 16 to `most` (<= 128) dividing n (16 if none does:
   `supports` then refuses it)."""
@@ -187,3 +241,34 @@ def norm(x_MI, kernel_IN, bias_N, dtype, planes: int, blocks: dict, **options):
   """`norm_gemm` with `fitting_blocks`' blocks."""
   return _dispatch(lambda interpret: norm_gemm(x_MI, kernel_IN, bias_N, dtype, planes,
                                                interpret=interpret, **blocks, **options))
+
+
+def splits_for(i: int, n: int, block_n: int, block_k: int, programs: int) -> int:
+  """The fewest input-width splits (powers of two that divide it) that give `linear_gemm`
+  at least `programs` programs: N / block_n alone leaves most SMs idle where N is narrow."""
+  s = 1
+  while (n // block_n) * s < programs and i % (2 * s * block_k) == 0:
+    s *= 2
+  return s
+
+
+def linear(x, kernel_IN, bias_N, dtype, *, block_n: int = 32, block_k: int = 64,
+           num_warps: int = 4, num_stages: int = 6, programs: int = 128) -> jax.Array:
+  """`layers.Linear`'s x @ W + b over x's last axis as `linear_gemm` (fp32 accumulation, one
+  rounding), or as `Linear` computes it in jnp where the rows or widths do not fit the
+  tiles (training batches, odd widths). The default tiling was the fastest of eleven for the
+  action loop's six GEMMs on cold weights in one process (`experiments/bench_loop_gemm.py`,
+  H200: 33.5 us a layer, XLA 38.6), though not in the next (39.7 against 36.7)."""
+  lead, i = x.shape[:-1], x.shape[-1]
+  x_MI = x.reshape(-1, i)
+  blocks = fitting_blocks(x_MI, kernel_IN, 1, block_n, block_k)
+  if blocks is None:
+    y = jnp.dot(x.astype(dtype), kernel_IN.astype(dtype))
+    return y if bias_N is None else y + bias_N.astype(dtype)
+  n = kernel_IN.shape[-1]
+  splits = splits_for(i, n, blocks["block_n"], blocks["block_k"], programs)
+  y = _dispatch(lambda interpret: linear_gemm(
+      x_MI, kernel_IN, bias_N, dtype, splits=splits, num_warps=num_warps,
+      num_stages=num_stages, interpret=interpret, **blocks))
+  return y.reshape(*lead, n)
+

@@ -1,0 +1,199 @@
+"""The action loop's six GEMMs a layer, streamed as the loop streams them: XLA vs Pallas.
+
+    python -m experiments.bench_loop_gemm --out /tmp/gemm.jsonl   # on the GPU
+
+Why a bench of its own: in the H200 trace of `plan` (session 32) a loop layer's six GEMMs
+take 30 us for 46 MB of weights (~1.5 TB/s of 4.8), and with the weights copied into L2
+just before (the stacked layout's `memcpy128`) still 28 us: the kernels, not the bytes, set
+their time. A micro-benchmark that reuses one weight (`bench_gelu_gemm`'s chain) times them
+L2-hot, as XLA's autotuner does, and so picks tilings for the wrong regime. Here every
+layer has its own weights (30 x 46 MB, far past the 50 MB L2), in the loop's order (q|k|v
+1024 -> 9216, o 3072 -> 1024, cross q and o 1024 -> 1024, FFN 1024 -> 4096 -> 1024, each
+with its bias; o reads the first 3,072 columns of q|k|v, where attention would be), inside
+a `fori_loop` like the Euler loop: one program, the weights its loop invariants, and the
+step count a runtime argument, so `(t(R2) - t(R1)) / (R2 - R1)` is one pass over the 30
+layers without the call's host time (which grows with its buffers). Rows give us a layer,
+the weights' TB/s, and the max deviation from the first variant's bf16 result after one
+pass. `--scale s` divides every width by s: us a layer against its bytes over several
+scales splits a kernel's fixed cost (launch, ramp, tail) from its streaming.
+
+Variants (`--variants`): "xla" (the model's `Linear`: [I, N] weights), "xla_t" ([N, I]
+weights, contracted on their minor axis), "xla_x" (XLA's exhaustive tiling search), "cublas"
+/ "cublas_t" (XLA's Triton GEMMs off), "norms" (no GEMM: 12 RMSNorm kernels a layer, the
+cost of one small kernel in a loop body's graph), and Pallas `row_gemm.linear_gemm` as
+"pallas:key=value,...": bn (block_n), bk (block_k), w (warps), st (stages), t (1: [N, I]
+weights), progs (programs a GEMM at least: the input width is split until N / bn x splits
+reaches it), only (a bit mask over `SHAPES`: the GEMMs that run as the variant, bit 0 q|k|v;
+XLA runs the others).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+
+from experiments import benchlog
+from wam_jax import row_gemm
+
+# (name, input width, output width) of the action expert's GEMMs at `wam-5b`, in order.
+SHAPES = (("qkv", 1024, 9216), ("o", 3072, 1024), ("cross_q", 1024, 1024),
+          ("cross_o", 1024, 1024), ("ffn_up", 1024, 4096), ("ffn_down", 4096, 1024))
+NORM_KERNELS = 12  # the loop layer's elementwise kernels (H200 trace, session 32)
+DEFAULT_VARIANTS = (
+    "xla", "xla_t", "cublas_t",
+    "pallas:bn=32,bk=256,st=3,t=1,progs=128", "pallas:bn=16,bk=256,st=3,t=1,progs=128",
+    "pallas:bn=32,bk=512,st=3,t=1,progs=128", "pallas:bn=32,bk=256,st=4,t=1,progs=256",
+    "pallas:bn=64,bk=128,st=4,t=1,progs=128", "pallas:bn=32,bk=128,st=4,t=0,progs=128")
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+  variants: tuple[str, ...] = DEFAULT_VARIANTS
+  rows: int = 32
+  layers: int = 30
+  steps: tuple[int, int] = (2, 6)  # R1, R2 passes over the layers
+  calls: int = 15
+  bandwidth: float = 2.8e12  # B/s for the floor column (the H100's measured copy rate)
+  scale: int = 1  # every width divided by this (fixed cost a kernel: time against bytes)
+  interpret: bool = False  # Pallas interpreted (CPU smoke run; times mean nothing)
+  out: str | None = None
+
+
+def parse(variant: str) -> tuple[str, dict]:
+  """"pallas:bn=32,t=1" -> ("pallas", {"bn": 32, "t": 1})."""
+  impl, _, rest = variant.partition(":")
+  if impl not in ("xla", "xla_t", "xla_x", "cublas", "cublas_t", "pallas", "norms"):
+    raise ValueError(f"variant {variant!r}: unknown implementation {impl!r}")
+  opts = {k: int(v) for k, v in (kv.split("=") for kv in rest.split(",") if kv)}
+  unknown = set(opts) - {"bn", "bk", "w", "st", "t", "progs", "only"}
+  if unknown or (opts and impl != "pallas"):
+    raise ValueError(f"variant {variant!r}: options {sorted(unknown or opts)} not understood")
+  return impl, opts
+
+
+def transposed(impl: str, opts: dict) -> bool:
+  return impl.endswith("_t") or bool(opts.get("t", 0))
+
+
+def gemm(impl: str, opts: dict, interpret: bool = False):
+  """y = x @ W + b in bf16 (fp32 accumulation), W as `transposed` says."""
+  if impl != "pallas":
+    dims = (((1,), (1,)), ((), ())) if transposed(impl, opts) else (((1,), (0,)), ((), ()))
+    return lambda x, w, b: (jax.lax.dot_general(x, w, dims, preferred_element_type=jnp.float32)
+                            + b).astype(jnp.bfloat16)
+
+  def run(x, w, b):
+    n, i = w.shape if opts.get("t") else w.shape[::-1]
+    kw = dict(block_n=opts.get("bn", 32), block_k=opts.get("bk", 128),
+              num_warps=opts.get("w", 4), num_stages=opts.get("st", 3))
+    splits = row_gemm.splits_for(i, n, kw["block_n"], kw["block_k"], opts.get("progs", 0))
+    return row_gemm.linear_gemm(x, w, b, jnp.bfloat16, transposed=bool(opts.get("t")),
+                                splits=splits, interpret=interpret, **kw)
+  return run
+
+
+def layer_pass(fns, x_MI, weights):
+  """The loop's order (`fns`: a GEMM per `SHAPES` entry): each GEMM reads the one before
+  (o the q columns of q|k|v)."""
+  qkv, o, cross_q, cross_o, up, down = fns
+  for w_qkv, b_qkv, w_o, b_o, w_cq, b_cq, w_co, b_co, w_up, b_up, w_down, b_down in weights:
+    y = qkv(x_MI, w_qkv, b_qkv)
+    y = o(y[:, :y.shape[1] // 3], w_o, b_o)
+    y = cross_o(cross_q(y, w_cq, b_cq), w_co, b_co)
+    x_MI = down(up(y, w_up, b_up), w_down, b_down)
+  return x_MI
+
+
+def norms_pass(x_MI, weights):
+  """`NORM_KERNELS` RMSNorms a layer, each its own kernel (an optimization barrier between
+  them keeps XLA from fusing them), each with its own scale: what one small elementwise
+  kernel of the loop costs, launch and ramp included."""
+  x = x_MI.astype(jnp.float32)
+  for layer in weights:
+    for k in range(NORM_KERNELS):
+      scale = layer[2 * (k % len(SHAPES)) + 1][:x.shape[1]]
+      x = x * jax.lax.rsqrt(jnp.mean(x * x, axis=1, keepdims=True) + 1e-6) * (1 + scale)
+      x = jax.lax.optimization_barrier(x)
+  return x.astype(x_MI.dtype)
+
+
+def shapes(scale: int) -> tuple:
+  return tuple((name, i // scale, n // scale) for name, i, n in SHAPES)
+
+
+def make_weights(a: Args, t: bool) -> list[tuple]:
+  """Per layer and GEMM (W, b), W [I, N] (or [N, I]) scaled to keep activations O(1)."""
+  key, out = jax.random.key(0), []
+  for layer in range(a.layers):
+    row = []
+    for g, (_, i, n) in enumerate(shapes(a.scale)):
+      kw, kb = jax.random.split(jax.random.fold_in(key, 10 * layer + g))
+      w = (jax.random.normal(kw, (i, n), jnp.float32) / i ** 0.5).astype(jnp.bfloat16)
+      row += [w.T.copy() if t else w, 0.1 * jax.random.normal(kb, (n,), jnp.float32)]
+    out.append(tuple(row))
+  return out
+
+
+def run_variant(a: Args, variant: str, x, weights, options) -> tuple[float, np.ndarray]:
+  impl, opts = parse(variant)
+  # `only`: a bit mask over SHAPES of the GEMMs the variant runs; XLA's runs the rest.
+  only = opts.get("only", (1 << len(SHAPES)) - 1)
+  rest = gemm("xla_t" if transposed(impl, opts) else "xla", {})  # the weights' layout
+  fns = [gemm(impl, opts, a.interpret) if only >> g & 1 else rest for g in range(len(SHAPES))]
+  one = (lambda x, w: norms_pass(x, w)) if impl == "norms" else (
+      lambda x, w: layer_pass(fns, x, w))
+  looped = lambda x, w, steps: jax.lax.fori_loop(0, steps, lambda _, x: one(x, w), x)
+  compiled = jax.jit(looped, compiler_options=options).lower(x, weights, 1).compile()
+  one_pass = np.asarray(compiled(x, weights, 1), np.float32)
+
+  def median_s(steps: int) -> float:
+    jax.block_until_ready(compiled(x, weights, steps))
+    times = []
+    for _ in range(a.calls):
+      t0 = time.perf_counter(); jax.block_until_ready(compiled(x, weights, steps))
+      times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+  r1, r2 = a.steps
+  return (median_s(r2) - median_s(r1)) / (r2 - r1), one_pass
+
+
+def main(a: Args) -> list[dict]:
+  x = jax.random.normal(jax.random.key(1), (a.rows, SHAPES[0][1] // a.scale), jnp.bfloat16)
+  layer_bytes = sum(2 * i * n + 4 * n for _, i, n in shapes(a.scale))
+  floor_us = 1e6 * layer_bytes / a.bandwidth
+  cache, ref, rows = {}, None, []
+  for variant in a.variants:
+    impl, opts = parse(variant)
+    t = transposed(impl, opts)
+    if t not in cache:
+      cache[t] = make_weights(a, t)
+    options = {"cublas": {"xla_gpu_enable_triton_gemm": False},
+               "cublas_t": {"xla_gpu_enable_triton_gemm": False},
+               "xla_x": {"xla_gpu_exhaustive_tiling_search": True}}.get(impl)
+    row = dict(bench="loop_gemm", variant=variant, rows=a.rows, layers=a.layers, scale=a.scale)
+    if impl != "norms":
+      row.update(layer_mb=round(layer_bytes / 1e6, 1), floor_us_per_layer=round(floor_us, 2))
+    try:
+      pass_s, got = run_variant(a, variant, x, cache[t], options)
+      us = 1e6 * pass_s / a.layers
+      row.update(us_per_layer=round(us, 2),
+                 us_per_kernel=round(us / (NORM_KERNELS if impl == "norms" else len(SHAPES)), 2))
+      if impl != "norms":
+        ref = got if ref is None else ref
+        row.update(tb_s=round(layer_bytes / us / 1e6, 2), vs_floor=round(us / floor_us, 2),
+                   max_dev_vs_first=float(np.abs(got - ref).max()),
+                   out_max=float(np.abs(ref).max()))
+    except Exception as e:  # one tiling Triton rejects must not lose the others
+      row["error"] = f"{type(e).__name__}: {str(e)[:300]}"
+    rows.append(benchlog.emit(row, a.out))
+  return rows
+
+
+if __name__ == "__main__":
+  main(tyro.cli(Args))
