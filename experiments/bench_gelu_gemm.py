@@ -7,7 +7,8 @@ the H100's ~2.8 TB/s copy rate). XLA's row is GELU(x @ W + b) as `blocks.fused_a
 runs it without `action_gelu_kernel` (H100, session 8: a split-K GEMM of 5.4 us and the GELU
 kernel of 2.0 us). Time per call from `--chain` dependent calls in one program (each output's
 first 1024 columns are the next input), so host dispatch is not in it; random operands, and
-every kernel row carries its max error against the jnp reference.
+every kernel row carries its max error against the jnp reference. Every call reads the same
+8 MB weight, L2-hot, unlike the loop: `bench_loop_gemm` times the loop's GEMMs cold.
 """
 
 from __future__ import annotations

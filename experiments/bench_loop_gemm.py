@@ -17,6 +17,10 @@ the weights' TB/s, and the max deviation from the first variant's bf16 result af
 pass. `--scale s` divides every width by s: us a layer against its bytes over several
 scales splits a kernel's fixed cost (launch, ramp, tail) from its streaming.
 
+Measured (session 33, `experiments/RESULTS.md`): 34-39 us a layer for XLA on an H100 or
+H200, Pallas tilings 33.5-46.6, cuBLAS 52, against 16.5 us of bytes at 2.8 TB/s; 2.3-2.7 us
+of each GEMM is fixed, and a small elementwise kernel costs 1.0-1.4 us.
+
 Variants (`--variants`): "xla" (the model's `Linear`: [I, N] weights), "xla_t" ([N, I]
 weights, contracted on their minor axis), "xla_x" (XLA's exhaustive tiling search), "cublas"
 / "cublas_t" (XLA's Triton GEMMs off), "norms" (no GEMM: 12 RMSNorm kernels a layer, the
@@ -44,11 +48,10 @@ from wam_jax import row_gemm
 SHAPES = (("qkv", 1024, 9216), ("o", 3072, 1024), ("cross_q", 1024, 1024),
           ("cross_o", 1024, 1024), ("ffn_up", 1024, 4096), ("ffn_down", 4096, 1024))
 NORM_KERNELS = 12  # the loop layer's elementwise kernels (H200 trace, session 32)
+# The best of session 33's tilings first (each within the 2-4 us spread between processes).
 DEFAULT_VARIANTS = (
-    "xla", "xla_t", "cublas_t",
-    "pallas:bn=32,bk=256,st=3,t=1,progs=128", "pallas:bn=16,bk=256,st=3,t=1,progs=128",
-    "pallas:bn=32,bk=512,st=3,t=1,progs=128", "pallas:bn=32,bk=256,st=4,t=1,progs=256",
-    "pallas:bn=64,bk=128,st=4,t=1,progs=128", "pallas:bn=32,bk=128,st=4,t=0,progs=128")
+    "xla", "norms", "pallas:bn=32,bk=64,st=6,progs=128", "pallas:bn=32,bk=128,st=4,progs=128",
+    "pallas:bn=64,bk=128,st=4,t=1,progs=128", "xla_t", "cublas_t")
 
 
 @dataclasses.dataclass(frozen=True)

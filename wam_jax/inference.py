@@ -116,8 +116,8 @@ class Planner:
   read their own offsets, so they are compiled apart (`plan` 63 s instead of 31 on the H100,
   38-56 s instead of 24-29 on the H200). "layers": the same, but stacked within each block
   (806 buffers): every block reads its stacks at the same rows, so XLA compiles one block's
-  kernels for all, and the `plan` compiles as fast as unpacked (H100, session 33: 19.5 s
-  against 34.8, but 31.5 ms a call against 30.7: 206 buffers more). "none":
+  kernels for all: the `plan` compiles faster, but runs slower (H100, session 33: 19.5 s
+  against 34.8 for "vectors", and 31.5 ms a call against 30.7: 206 buffers more). "none":
   the leaves as they are. "stack": every weight stacked (49 buffers; with
   `pack_keep=STACK_KEEP` 168, and 38.1 ms on that H200: see `MATRICES`), "small": the
   weights of up to 64 Ki elements as one flat buffer per dtype (463), "norms": the same with

@@ -263,8 +263,7 @@ def linear(x, kernel_IN, bias_N, dtype, *, block_n: int = 32, block_k: int = 64,
   x_MI = x.reshape(-1, i)
   blocks = fitting_blocks(x_MI, kernel_IN, 1, block_n, block_k)
   if blocks is None:
-    y = jnp.dot(x.astype(dtype), kernel_IN.astype(dtype))
-    return y if bias_N is None else y + bias_N.astype(dtype)
+    return layers.affine(x, kernel_IN, bias_N, dtype)
   n = kernel_IN.shape[-1]
   splits = splits_for(i, n, blocks["block_n"], blocks["block_k"], programs)
   y = _dispatch(lambda interpret: linear_gemm(
