@@ -3,32 +3,33 @@
     python -m experiments.bench_loop_gemm --out /tmp/gemm.jsonl   # on the GPU
 
 Why a bench of its own: in the H200 trace of `plan` (session 32) a loop layer's six GEMMs
-take 30 us for 46 MB of weights (~1.5 TB/s of 4.8), and with the weights copied into L2
-just before (the stacked layout's `memcpy128`) still 28 us: the kernels, not the bytes, set
-their time. A micro-benchmark that reuses one weight (`bench_gelu_gemm`'s chain) times them
-L2-hot, as XLA's autotuner does, and so picks tilings for the wrong regime. Here every
-layer has its own weights (30 x 46 MB, far past the 50 MB L2), in the loop's order (q|k|v
-1024 -> 9216, o 3072 -> 1024, cross q and o 1024 -> 1024, FFN 1024 -> 4096 -> 1024, each
-with its bias; o reads the first 3,072 columns of q|k|v, where attention would be), inside
-a `fori_loop` like the Euler loop: one program, the weights its loop invariants, and the
-step count a runtime argument, so `(t(R2) - t(R1)) / (R2 - R1)` is one pass over the 30
-layers without the call's host time (which grows with its buffers). Rows give us a layer,
-the weights' TB/s, and the max deviation from the first variant's bf16 result after one
-pass. `--scale s` divides every width by s: us a layer against its bytes over several
-scales splits a kernel's fixed cost (launch, ramp, tail) from its streaming.
+take 30 us for 46 MB of weights (~1.5 TB/s of 4.8), and with the weights copied into L2 just
+before (the stacked layout's `memcpy128`) still 28 us: the kernels, not the bytes, set their
+time. A micro-benchmark that reuses one weight (`bench_gelu_gemm`'s chain) times them
+L2-hot, as XLA's autotuner most likely does too (it reruns each candidate on the same
+buffers), and so ranks tilings in the wrong regime. Here every layer has its own weights (30
+x 46 MB, far past the 50 MB L2), in the loop's order (q|k|v 1024 -> 9216, o 3072 -> 1024,
+cross q and o 1024 -> 1024, FFN 1024 -> 4096 -> 1024, each with its bias; o reads the first
+3,072 columns of q|k|v, where attention would be), inside a `fori_loop` like the Euler loop:
+one program, the weights its loop invariants, and the step count a runtime argument, so
+`(t(R2) - t(R1)) / (R2 - R1)` is one pass over the 30 layers without the call's host time
+(which grows with its buffers). Rows give us a layer, the weights' TB/s, and the max
+deviation from the first variant's bf16 result after one pass. `--scale s` divides every
+width by s: us a layer against its bytes over several scales splits a kernel's fixed cost
+(launch, ramp, tail) from its streaming.
 
 Measured (session 33, `experiments/RESULTS.md`): 34-39 us a layer for XLA on an H100 or
 H200, Pallas tilings 33.5-46.6, cuBLAS 52, against 16.5 us of bytes at 2.8 TB/s; 2.3-2.7 us
 of each GEMM is fixed, and a small elementwise kernel costs 1.0-1.4 us.
 
-Variants (`--variants`): "xla" (the model's `Linear`: [I, N] weights), "xla_t" ([N, I]
-weights, contracted on their minor axis), "xla_x" (XLA's exhaustive tiling search), "cublas"
-/ "cublas_t" (XLA's Triton GEMMs off), "norms" (no GEMM: 12 RMSNorm kernels a layer, the
-cost of one small kernel in a loop body's graph), and Pallas `row_gemm.linear_gemm` as
-"pallas:key=value,...": bn (block_n), bk (block_k), w (warps), st (stages), t (1: [N, I]
-weights), progs (programs a GEMM at least: the input width is split until N / bn x splits
-reaches it), only (a bit mask over `SHAPES`: the GEMMs that run as the variant, bit 0 q|k|v;
-XLA runs the others).
+Variants (`--variants`): "xla" (XLA's GEMM on `Linear`'s [I, N] weights, the bias added to
+the fp32 product before one rounding), "xla_t" ([N, I] weights, contracted on their minor
+axis), "xla_x" (XLA's exhaustive tiling search), "cublas" / "cublas_t" (XLA's Triton GEMMs
+off), "norms" (no GEMM: 12 RMSNorm kernels a layer, the cost of one small kernel in a loop
+body's graph), and Pallas `row_gemm.linear_gemm` as "pallas:key=value,...": bn (block_n), bk
+(block_k), w (warps), st (stages), t (1: [N, I] weights), progs (programs a GEMM at least:
+the input width is split until N / bn x splits reaches it), only (a bit mask over `SHAPES`:
+the GEMMs that run as the variant, bit 0 q|k|v; XLA runs the others).
 """
 
 from __future__ import annotations
