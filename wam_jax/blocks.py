@@ -21,7 +21,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from wam_jax import attention, axes, decode_attention, layers, residual_norm, rope, row_gemm
+from wam_jax import (action_tail, attention, axes, decode_attention, layers, residual_norm, rope,
+                     row_gemm)
 from wam_jax.configs import ModelConfig
 
 ACT = (axes.BATCH, axes.SEQ, axes.EMBED)
@@ -150,14 +151,30 @@ class DiTBlock(nnx.Module):
   def context_kv(self, ctx_BCD: jax.Array) -> tuple[jax.Array, jax.Array]:
     return self.cross_attn.key_value(ctx_BCD)
 
+  def attend_context(self, x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_len, implementation=None,
+                     decode=None, gemms: Mapping[str, layers.Gemm] | None = None):
+    """`finish` up to the cross-attention core: (the stream after the self-attention's gated
+    residual, the cross-attention's output [B, L, H, K])."""
+    g = (gemms or {}).get
+    x = x_BLD + layers.gate(self.self_attn.out(o_BLHK, g("o")), mod[2])
+    q = self.cross_attn.query(self.norm3(x), g("cross_q"))
+    return x, attention.cross_attention(q, ctx_k, ctx_v, ctx_len, implementation, decode)
+
+  def tail_weights(self) -> action_tail.Weights:
+    """The weights of `finish` after the cross-attention core, for `action_tail`."""
+    o, fc1, fc2 = self.cross_attn.o, self.ffn.fc1, self.ffn.fc2
+    bias = lambda lin: (jnp.zeros(lin.kernel.shape[-1:], lin.kernel.dtype) if lin.bias is None
+                        else lin.bias[...])
+    return action_tail.Weights(o.kernel[...], bias(o), fc1.kernel[...], bias(fc1),
+                               fc2.kernel[...], bias(fc2), self.modulation[...])
+
   def finish(self, x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_len, implementation=None,
              decode=None, gemms: Mapping[str, layers.Gemm] | None = None):
     """Everything after the self-attention core: o-proj, cross-attention, FFN (`decode`: the
     Pallas cross-attention's kernel settings; `gemms`: other GEMMs by `ACTION_GEMMS` name)."""
     g = (gemms or {}).get
-    x = x_BLD + layers.gate(self.self_attn.out(o_BLHK, g("o")), mod[2])
-    q = self.cross_attn.query(self.norm3(x), g("cross_q"))
-    c = attention.cross_attention(q, ctx_k, ctx_v, ctx_len, implementation, decode)
+    x, c = self.attend_context(x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_len, implementation,
+                               decode, gemms)
     x = x + self.cross_attn.out(c, g("cross_o")).astype(jnp.float32)
     h = self.ffn.fc1(layers.adaln(x, mod[3], mod[4], self.eps), g("ffn_up"))
     h = axes.constrain(layers.gelu_tanh(h), (axes.BATCH, axes.SEQ, axes.MLP))
@@ -228,9 +245,22 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
   gemms = action_gemms(cfg)
   o, slots_kv = _action_self_attention(block, h, action, slots_kv, cfg, gemms.get("qkv"))
   impl = cfg.action_attention_impl or cfg.attention_impl
-  x_a = block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
-                     cfg.decode_kernel(1), gemms)
-  return x_a, slots_kv
+  if not cfg.action_tail_kernel:
+    x_a = block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
+                       cfg.decode_kernel(1), gemms)
+    return x_a, slots_kv
+  # The Pallas cross-attention's key splits come unmerged: the tail kernel merges them.
+  x, c = block.attend_context(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
+                              dict(cfg.decode_kernel(1), partials=True), gemms)
+  b, l, d = x.shape
+  if action.e0.shape[1] != l:
+    raise ValueError(f"action tail kernel: {action.e0.shape[1]} time segments for {l} tokens "
+                     "(the action stream has one per token)")
+  plan = action_tail.plan_for(d, cfg.action_ffn_dim, programs=cfg.action_tail_programs)
+  c = c if isinstance(c, decode_attention.Partials) else c.reshape(b * l, d)
+  x = action_tail.apply(x.reshape(b * l, d), c, block.tail_weights(),
+                        action.e0.reshape(b * l, 6, d), block.eps, plan, cfg.dtype)
+  return axes.constrain(x.reshape(b, l, d), ACT), slots_kv
 
 
 def action_gemms(cfg: ModelConfig) -> dict[str, layers.Gemm]:

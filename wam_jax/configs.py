@@ -109,6 +109,11 @@ class ModelConfig:
   # six took 33.5 and 39.7 us a layer in two processes, XLA 38.6 and 36.7.
   action_gemm_kernel: tuple[str, ...] = ()
   action_gemm_blocks: tuple[int, int, int, int, int] = (32, 64, 4, 6, 128)
+  # The action layer's tail (cross o, residual, adaLN 2, FFN, gated residual) as one
+  # persistent Pallas kernel whose phases meet at grid barriers (`wam_jax.action_tail`), run
+  # by this many programs (<= the GPU's SMs: all must be resident at once).
+  action_tail_kernel: bool = False
+  action_tail_programs: int = 128
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
@@ -150,6 +155,11 @@ class ModelConfig:
     if len(self.action_gemm_blocks) != 5 or min(self.action_gemm_blocks) < 1:
       raise ValueError(f"{self.name}: action_gemm_blocks={self.action_gemm_blocks} (block_n, "
                        "block_k, warps, stages, programs), each >= 1")
+    if self.action_tail_kernel and (self.action_fused_residual or {"cross_o", "ffn_up",
+                                                                     "ffn_down"} & set(
+                                                                         self.action_gemm_kernel)):
+      raise ValueError(f"{self.name}: action_tail_kernel runs the cross o and FFN GEMMs "
+                       "itself (not with action_fused_residual or their action_gemm_kernel)")
     if len(self.decode_splits) != 2 or min(self.decode_splits) < 1:
       raise ValueError(f"{self.name}: decode_splits={self.decode_splits} (self, cross), each >= 1")
     for field in ("align_source_block", "align_target_block", "student_block"):

@@ -215,6 +215,21 @@ def _merge_kernel(o_ref, m_ref, s_ref, out_ref, *, splits):
   out_ref[...] = (acc_LK / jnp.maximum(den_L, 1e-30)[:, None]).astype(out_ref.dtype)
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Partials:
+  """The key splits' unmerged output (`attend(partials=True)`): o [B, H, J, L, K]
+  unnormalised, m and s [B, H, J, L] fp32, for a kernel that merges them itself
+  (`action_tail`: one phase instead of XLA's 2-3 kernels)."""
+
+  o: jax.Array
+  m: jax.Array
+  s: jax.Array
+
+  def merged(self, dtype) -> jax.Array:
+    return merge(self.o, self.m, self.s, dtype)
+
+
 def merge(o_BHJLK, m_BHJL, s_BHJL, dtype, *, kernel: bool = False, interpret: bool = False):
   """The key splits' partials -> [B, L, H, K]: in XLA (a weights fusion, then the weighted
   sum with its transpose: two kernels) or as one Pallas kernel writing [B, L, H, K] directly."""
@@ -238,7 +253,7 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
            rope=None, k_splits: int = 1, max_block: int = 64, num_warps: int = 4,
            num_stages: int = 2, merge_kernel: bool = False, own_split: bool = False,
            q_norm: RowNorm | None = None, k_norm: RowNorm | None = None,
-           interpret: bool = False) -> jax.Array:
+           partials: bool = False, interpret: bool = False) -> jax.Array | Partials:
   """softmax(q k^T / sqrt(K)) v over the first `kv_lengths_B` keys (all if None), and over
   the keys of `extra_kv` = (k, v) after them if given: [B, L, H, K]. Any operand may be a
   `plane` (array, g) instead of an array.
@@ -251,6 +266,7 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   `merge_kernel`: merge the key splits in a second Pallas kernel instead of XLA's two.
   `own_split`: each later key set is a split of its own, not the last split's second task.
   `q_norm` / `k_norm`: q / the `extra_kv` keys come unnormed and are normed on chip.
+  `partials`: split keys' outputs unmerged (`Partials`; merged as ever with one program).
   """
   sets = [(k_BSHK, v_BSHK)] + ([] if extra_kv is None else [tuple(extra_kv)])
   if kv_lengths_B is not None and extra_kv is not None:
@@ -310,4 +326,6 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   )(*args)
   if programs == 1:
     return outs[0]
+  if partials:
+    return Partials(*outs)
   return merge(*outs, dtype, kernel=merge_kernel, interpret=interpret)

@@ -86,6 +86,10 @@ STACK_KEEP = ("*/qkv/bias", "*/norm_qk/scale")
 # XLA copies each stacked matrix out before its GEMM (H200, session 32: 180 `memcpy128` an
 # Euler step, `plan` 38.1 ms against 29.3 with the matrices whole).
 MATRICES = ("*/kernel",)
+# With `action_tail_kernel`, the tail kernel's vectors stay whole too: a slice of a stack
+# handed to a Pallas call is a copy kernel of its own (deviceless: 3 a layer and step).
+TAIL_KEEP = ("blocks/*/action/cross_attn/o/bias", "blocks/*/action/ffn/fc1/bias",
+             "blocks/*/action/ffn/fc2/bias", "blocks/*/action/modulation")
 PACKINGS = ("vectors", "none", "layers", "stack", "small", "norms")
 DEFAULT_PACKING = "vectors"
 
@@ -144,6 +148,7 @@ class Planner:
       names = _names(params)
       patterns = tuple(pack_keep) + {"norms": ("*/bias",), "vectors": STACK_KEEP + MATRICES,
                                      "layers": STACK_KEEP + MATRICES}.get(pack_weights, ())
+      patterns += TAIL_KEEP if model.config.action_tail_kernel else ()
       keep = [any(fnmatch.fnmatchcase(name, p) for p in patterns) for name in names]
       groups = [_layer(name) for name in names] if pack_weights == "layers" else None
       self.packing = packing = (
