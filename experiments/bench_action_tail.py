@@ -44,6 +44,7 @@ class Args:
   steps: tuple[int, int] = (2, 6)  # R1, R2 passes over the layers
   calls: int = 15
   bandwidth: float = 2.8e12  # B/s for the floor column (the H100's measured copy rate)
+  interpret: bool = False  # "phases" interpreted (a CPU smoke run; times mean nothing)
   out: str | None = None
 
 
@@ -97,7 +98,8 @@ def layer_fn(a: Args, impl: str, opts: dict):
                               num_warps=opts.get("warps", 4))
 
   def run(x, c, w, e0):
-    return action_tail.tail(x, c, w, e0, 1e-6, plan, fused=impl == "fused")
+    return action_tail.tail(x, c, w, e0, 1e-6, plan, fused=impl == "fused",
+                            interpret=a.interpret)
   return run
 
 

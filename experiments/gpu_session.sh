@@ -155,6 +155,10 @@ export -f cb_summary cb_log cmd_buffer_log
 # (LOOP_GEMM=1, LOOP_GEMM_S seconds, 150 by default; first, as it decides what to build).
 (( ${LOOP_GEMM:-0} )) && step ${LOOP_GEMM_S:-150} python -m experiments.bench_loop_gemm \
   --out "$OUT/results.jsonl" ${LOOP_GEMM_ARGS:-}
+# The layer tail on cold weights: XLA, the persistent kernel, its phases as kernels, and
+# the cost of a grid barrier (TAIL_BENCH=1 by default, TAIL_BENCH_S seconds, 150 by default).
+(( ${TAIL_BENCH:-1} )) && step ${TAIL_BENCH_S:-150} python -m experiments.bench_action_tail \
+  --out "$OUT/results.jsonl" ${TAIL_BENCH_ARGS:-}
 if (( ${VLOG:-0} )); then
   for f in "" "${separate[@]}"; do
     echo "--- XLA_FLAGS +$f"

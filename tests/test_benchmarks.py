@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from experiments import bench_infer, bench_loop_gemm, bench_train, flops
+from experiments import bench_action_tail, bench_infer, bench_loop_gemm, bench_train, flops
 from wam_jax import configs
 
 
@@ -129,6 +129,25 @@ def test_loop_gemm_bench_agrees_across_layouts_and_kernels():
     bench_loop_gemm.parse("triton:bn=16")
   with pytest.raises(ValueError, match="not understood"):
     bench_loop_gemm.parse("xla:bn=16")
+
+
+def test_action_tail_bench_agrees_with_xla():
+  """The tail bench at 1/16 width (CPU, phases interpreted): the phases' pass equals XLA's
+  to bf16 rounding, the fused kernel is refused by name (it cannot run interpreted) without
+  losing the other rows, and bad variants are refused."""
+  rows = bench_action_tail.main(bench_action_tail.Args(
+      variants=("xla", "phases:programs=8,bn=16,bk=16", "fused"), width=64, ffn=256, layers=2,
+      steps=(1, 2), calls=1, interpret=True))
+  assert [r["variant"] for r in rows] == ["xla", "phases:programs=8,bn=16,bk=16", "fused"]
+  assert rows[0]["layer_mb"] == round((2 * (64 * 64 + 2 * 64 * 256) + 2 * (2 * 64 + 256)) / 1e6, 1)
+  assert rows[1]["timeouts"] == 0 and rows[1]["out_max"] > 1.0
+  assert rows[1]["max_dev_vs_first"] <= 0.05 * rows[1]["out_max"], rows[1]
+  assert "error" in rows[2] and "error" not in rows[1]
+  assert bench_action_tail.parse("barrier:n=4") == ("barrier", {"n": 4})
+  with pytest.raises(ValueError, match="not understood"):
+    bench_action_tail.parse("xla:bn=16")
+  with pytest.raises(ValueError, match="unknown implementation"):
+    bench_action_tail.parse("triton")
 
 
 @pytest.mark.slow
