@@ -28,7 +28,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 from experiments import benchlog
-from wam_jax import action_tail
+from wam_jax import action_tail, persistent
 
 DEFAULT_VARIANTS = ("xla", "fused", "phases", "fused:warps=8", "fused:bk=64",
                     "barrier:n=4", "barrier:n=36")
@@ -76,8 +76,8 @@ def make_layers(a: Args) -> list[action_tail.Weights]:
 def barrier_kernel(sem_ref, out_ref, *, n: int, programs: int):
   late = jnp.int32(0)
   for i in range(n):
-    late += action_tail.barrier(sem_ref, (i + 1) * programs)
-  action_tail.release(sem_ref, (n + 1) * programs)
+    late += persistent.barrier(sem_ref, (i + 1) * programs)
+  persistent.release(sem_ref, (n + 1) * programs)
   out_ref[pl.program_id(0)] = late
 
 
@@ -86,7 +86,7 @@ def barriers(n: int, programs: int):
   return pl.pallas_call(
       functools.partial(barrier_kernel, n=n, programs=programs), grid=(programs,),
       out_shape=jax.ShapeDtypeStruct((programs,), jnp.int32), name="barriers",
-      compiler_params=plgpu.CompilerParams(num_warps=4))(action_tail.semaphore()).sum()
+      compiler_params=plgpu.CompilerParams(num_warps=4))(persistent.semaphore()).sum()
 
 
 def layer_fn(a: Args, impl: str, opts: dict):

@@ -1,0 +1,268 @@
+"""Persistent Pallas (Triton) kernels of the action loop: phases joined by grid barriers.
+
+At 32 tokens a loop layer is launch- and ramp-bound, not byte-bound (session 33): its 20
+kernels take 62 us for 70 MB (H200), each GEMM carrying 2.3-2.7 us of fixed cost and each
+small kernel 1.0-1.4 us, and no kernel can load its weights before the one in front of it
+ends (XLA's kernels open with `griddepcontrol.wait`). A persistent kernel runs several of
+those steps as phases of one grid of `programs` (<= the SMs, so all are resident at once
+and a spin barrier cannot deadlock): a phase reads what other programs wrote in the one
+before, so a grid barrier (an atomic counter, spun on) separates them, and the weights,
+which depend on nothing, are loaded ahead: a phase's `prefetch` runs while earlier phases
+and barriers do, its loads in flight.
+
+`fused=False` runs each phase as a pallas_call of its own (the same code, launches instead
+of barriers): how the CPU tests run it interpreted (a spin barrier deadlocks sequential
+interpretation), and the GPU's control for what the barriers buy.
+
+The building blocks here: `Tiling` (a GEMM phase cut into column tiles x K-splits, dealt
+round-robin), `gemm_partials` / `product` / `slabs` (a program's items of such a phase),
+`rows` (a phase a row at a time), `merge` (split attention's partials merged), `barrier`,
+`release` and `call` (the pallas_call(s) of a list of `Phase`s). Inference only. Letters:
+M rows (batch x tokens), S K-splits, N output width.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
+
+SPIN_LIMIT = 1 << 16  # polls of a barrier (~1 us each) before a program gives up, counted
+
+
+@dataclasses.dataclass(frozen=True)
+class Tiling:
+  """How a GEMM phase is cut: `block_n` output columns by `splits` slices of the input
+  width make its items, dealt round-robin to the programs."""
+
+  n: int
+  k: int
+  block_n: int
+  block_k: int
+  splits: int = 1
+
+  @property
+  def tiles(self) -> int:
+    return self.n // self.block_n
+
+  @property
+  def items(self) -> int:
+    return self.tiles * self.splits
+
+  @property
+  def part(self) -> int:
+    return self.k // self.splits
+
+  def check(self, what: str) -> str | None:
+    pow2 = lambda v: v >= 16 and v & (v - 1) == 0
+    if not (pow2(self.block_n) and pow2(self.block_k)):
+      return f"{what}: blocks {self.block_k} -> {self.block_n} must be powers of two >= 16"
+    if self.n % self.block_n or self.k % (self.splits * self.block_k):
+      return (f"{what}: widths {self.k} -> {self.n} are not multiples of blocks "
+              f"{self.splits} x {self.block_k} -> {self.block_n}")
+    return None
+
+
+def tiling(n: int, k: int, programs: int, block_n: int = 32, block_k: int = 128) -> Tiling:
+  """K-splits (powers of two) until the items reach `programs` where the widths allow."""
+  bn, bk = min(block_n, n), min(block_k, k)
+  splits = 1
+  while n // bn * splits * 2 <= programs and k % (2 * splits * bk) == 0:
+    splits *= 2
+  return Tiling(n, k, bn, bk, splits)
+
+
+def items(count: int, programs: int) -> list[tuple[jax.Array, jax.Array]]:
+  """This program's items of `count`, dealt round-robin: (item, present) a round."""
+  p = pl.program_id(0)
+  return [(p + r * programs, p + r * programs < count) for r in range(pl.cdiv(count, programs))]
+
+
+def slab(w_ref, t: Tiling, item) -> list[jax.Array]:
+  """An item's weights, [block_k, block_n] chunks along its input slice (loads issued now)."""
+  col, split = item % t.tiles, item // t.tiles
+  return [w_ref[pl.ds(split * t.part + c * t.block_k, t.block_k),
+                pl.ds(col * t.block_n, t.block_n)] for c in range(t.part // t.block_k)]
+
+
+def slabs(w_ref, t: Tiling, programs: int):
+  """A `Phase.prefetch` of this program's slab of `t` where it has a single item (more
+  would not fit in registers; their loads stay in the phase)."""
+  if pl.cdiv(t.items, programs) != 1:
+    return None
+  return [slab(w_ref, t, item) for item, _ in items(t.items, programs)]
+
+
+def product(a_ref, chunks, t: Tiling, item) -> jax.Array:
+  """[M, block_n] fp32: the item's slice of a @ W from its loaded chunks (a cast to W's
+  dtype on chip)."""
+  split = item // t.tiles
+  acc = None
+  for c, w in enumerate(chunks):
+    a = a_ref[:, pl.ds(split * t.part + c * t.block_k, t.block_k)].astype(w.dtype)
+    y = jnp.dot(a, w, preferred_element_type=jnp.float32)
+    acc = y if acc is None else acc + y
+  return acc
+
+
+def gemm(a_ref, w_ref, t: Tiling, programs: int, epilogue, prefetched=None):
+  """A GEMM phase: `epilogue(item, col, split, acc [M, block_n] fp32)` for each item."""
+  for r, (item, present) in enumerate(items(t.items, programs)):
+    @pl.when(present)
+    def _():
+      chunks = prefetched[r] if prefetched is not None else slab(w_ref, t, item)
+      epilogue(item, item % t.tiles, item // t.tiles, product(a_ref, chunks, t, item))
+
+
+def gemm_partials(a_ref, w_ref, p_ref, t: Tiling, programs: int, prefetched=None):
+  """A split-K GEMM phase: each item's fp32 product into its split's plane of p [S, M, N]."""
+  def store(item, col, split, acc):
+    p_ref[split, :, pl.ds(col * t.block_n, t.block_n)] = acc
+  gemm(a_ref, w_ref, t, programs, store, prefetched)
+
+
+def projection(p_ref, bias_ref, row, dtype) -> jax.Array:
+  """A split-K projection's row as `layers.affine` rounds it: the splits' sum, then its bias,
+  in `dtype`; returned in fp32."""
+  y = jnp.sum(p_ref[:, row, :], axis=0)
+  return (y.astype(dtype) + bias_ref[...].astype(dtype)).astype(jnp.float32)
+
+
+def layer_norm(x_D, eps: float) -> jax.Array:
+  mean = jnp.mean(x_D)
+  c = x_D - mean
+  return c * jax.lax.rsqrt(jnp.mean(c * c) + eps)
+
+
+def rows(m: int, programs: int, body):
+  """A row phase: `body(row)` for each of m rows, a program a row."""
+  p = pl.program_id(0)
+  for r in range(pl.cdiv(m, programs)):
+    row = p + r * programs
+    pl.when(row < m)(lambda row=row: body(row))
+
+
+def merge(o_ref, m_ref, s_ref, out_ref, programs: int):
+  """Split attention's partials (o [B, H, J, L, K] unnormalised, m and s [B, H, J, L]) into
+  out [B * L, H * K] as `decode_attention.merge` does: a program per head and 8 rows."""
+  b, h, j, l, k = o_ref.shape
+  rb = min(l, 8)
+  blocks = l // rb
+  for item, present in items(b * h * blocks, programs):
+    @pl.when(present)
+    def _():
+      bi, hi, ri = item // (h * blocks), item // blocks % h, item % blocks
+      sl = pl.ds(ri * rb, rb)
+      m = [m_ref[bi, hi, s, sl] for s in range(j)]
+      top = functools.reduce(jnp.maximum, m)
+      w = [jnp.exp(m_s - top) for m_s in m]
+      acc = sum(o_ref[bi, hi, s, sl, :] * w_s[:, None] for s, w_s in enumerate(w))
+      den = sum(s_ref[bi, hi, s, sl] * w_s for s, w_s in enumerate(w))
+      out_ref[pl.ds(bi * l + ri * rb, rb), pl.ds(hi * k, k)] = (
+          acc / jnp.maximum(den, 1e-30)[:, None]).astype(out_ref.dtype)
+
+
+def barrier(sem_ref, target: int) -> jax.Array:
+  """Wait until every program has arrived `target` times in all (the count only grows within
+  a call): 1 if this program gave up after `SPIN_LIMIT` polls (wrong results, but no hung
+  device), else 0."""
+  plgpu.debug_barrier()  # the CTA's stores issued before its arrival (acq_rel) is seen
+  plgpu.atomic_add(sem_ref, (0,), 1)
+
+  def poll(carry):
+    _, spins = carry
+    return plgpu.atomic_add(sem_ref, (0,), 0), spins + 1
+
+  seen, _ = jax.lax.while_loop(
+      lambda carry: (carry[0] < target) & (carry[1] < SPIN_LIMIT), poll,
+      (jnp.int32(0), jnp.int32(0)))
+  plgpu.debug_barrier()
+  return (seen < target).astype(jnp.int32)
+
+
+def release(sem_ref, total: int):
+  """Leave the semaphore as it was found, 0: the program that arrives last here (`total`
+  arrivals in all, after every other program's last poll) resets it. So the semaphore is
+  a zeros constant of the caller's program, handed to every call unaliased and never seen
+  changed from outside (XLA runs one kernel at a time on its stream), where an aliased
+  zeros buffer would cost a copy kernel a call."""
+  plgpu.debug_barrier()
+  last = plgpu.atomic_add(sem_ref, (0,), 1) == total - 1
+
+  @pl.when(last)
+  def _():
+    plgpu.atomic_xchg(sem_ref, (0,), 0)
+
+
+def semaphore() -> jax.Array:
+  return jnp.zeros((1,), jnp.int32)
+
+
+@dataclasses.dataclass(frozen=True)
+class Phase:
+  """`run(r)` writes its outputs through the refs `r` (a dict by name). `prefetch(r)`, in
+  the fused kernel, runs after phase `prefetch_after` (-1: at entry) and its results are
+  `r[name]` when `run` runs (None: no prefetch, or the phases run apart)."""
+
+  run: Callable[[dict], None]
+  prefetch: Callable[[dict], object] | None = None
+  prefetch_after: int = -1
+  name: str = ""
+
+
+def _fused_kernel(*refs, phases, inputs, outputs, programs):
+  r = dict(zip(inputs + ("sem",) + outputs + ("timeouts",), refs))
+  ahead = {i: [ph for ph in phases if ph.prefetch and ph.prefetch_after == i]
+           for i in range(-1, len(phases))}
+  for ph in ahead[-1]:
+    r[ph.name] = ph.prefetch(r)
+  late = jnp.int32(0)
+  for i, ph in enumerate(phases):
+    if i:
+      late += barrier(r["sem"], i * programs)
+    ph.run(r)
+    for later in ahead[i]:
+      r[later.name] = later.prefetch(r)
+  release(r["sem"], len(phases) * programs)
+  r["timeouts"][pl.program_id(0)] = late
+
+
+def _phase_kernel(*refs, phase, inputs, outputs):
+  # refs: the inputs, the state (aliased: read through the outputs), the outputs.
+  r = dict(zip(inputs, refs)) | dict(zip(outputs, refs[len(inputs) + len(outputs):]))
+  phase.run(r)
+
+
+def call(phases: list[Phase], inputs: Mapping[str, jax.Array],
+         outputs: Mapping[str, jax.ShapeDtypeStruct], *, programs: int, num_warps: int,
+         name: str, fused: bool = True, interpret: bool = False):
+  """Run `phases` over `inputs`, writing `outputs` (scratch among them): (outputs by name,
+  barrier timeouts summed over the programs: 0; always 0 unfused)."""
+  in_names, out_names = tuple(inputs), tuple(outputs)
+  shapes = list(outputs.values())
+  params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
+  if fused:
+    if interpret:
+      raise ValueError(f"{name}: the fused kernel's spin barriers cannot run interpreted "
+                       "(programs run one after another): fused=False")
+    outs = pl.pallas_call(
+        functools.partial(_fused_kernel, phases=tuple(phases), inputs=in_names,
+                          outputs=out_names, programs=programs),
+        grid=(programs,), out_shape=shapes + [jax.ShapeDtypeStruct((programs,), jnp.int32)],
+        name=name, compiler_params=params)(*inputs.values(), semaphore())
+    return dict(zip(out_names, outs[:-1])), outs[-1].sum()
+  state = [jnp.zeros(s.shape, s.dtype) for s in shapes]
+  n_in = len(in_names)
+  for i, ph in enumerate(phases):
+    state = pl.pallas_call(
+        functools.partial(_phase_kernel, phase=ph, inputs=in_names, outputs=out_names),
+        grid=(programs,), out_shape=shapes,
+        input_output_aliases={n_in + k: k for k in range(len(state))},
+        interpret=interpret, name=f"{name}_{i}", compiler_params=params)(
+            *inputs.values(), *state)
+  return dict(zip(out_names, state)), jnp.int32(0)
