@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from wam_jax import (action_tail, attention, axes, decode_attention, layers, residual_norm, rope,
+from wam_jax import (action_middle, action_tail, attention, axes, decode_attention, layers, residual_norm, rope,
                      row_gemm)
 from wam_jax.configs import ModelConfig
 
@@ -168,6 +168,16 @@ class DiTBlock(nnx.Module):
     return action_tail.Weights(o.kernel[...], bias(o), fc1.kernel[...], bias(fc1),
                                fc2.kernel[...], bias(fc2), self.modulation[...])
 
+  def middle_weights(self) -> action_middle.Weights:
+    """The weights of `attend_context` around its cross-attention core, for
+    `action_middle`."""
+    o, q = self.self_attn.o, self.cross_attn.q
+    bias = lambda lin: (jnp.zeros(lin.kernel.shape[-1:], lin.kernel.dtype) if lin.bias is None
+                        else lin.bias[...])
+    return action_middle.Weights(o.kernel[...], bias(o), self.norm3.scale[...],
+                                 self.norm3.bias[...], q.kernel[...], bias(q),
+                                 self.cross_attn.norm_q.scale[...], self.modulation[...])
+
   def finish(self, x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_len, implementation=None,
              decode=None, gemms: Mapping[str, layers.Gemm] | None = None):
     """Everything after the self-attention core: o-proj, cross-attention, FFN (`decode`: the
@@ -243,23 +253,35 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
   mod = block.mod(action.e0)
   h = layers.adaln(x_a, mod[0], mod[1], block.eps)
   gemms = action_gemms(cfg)
-  o, slots_kv = _action_self_attention(block, h, action, slots_kv, cfg, gemms.get("qkv"))
+  o, slots_kv = _action_self_attention(block, h, action, slots_kv, cfg, gemms.get("qkv"),
+                                       partials=cfg.action_middle_kernel)
   impl = cfg.action_attention_impl or cfg.attention_impl
   if not cfg.action_tail_kernel:
     x_a = block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
                        cfg.decode_kernel(1), gemms)
     return x_a, slots_kv
-  # The Pallas cross-attention's key splits come unmerged: the tail kernel merges them.
-  x, c = block.attend_context(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
-                              dict(cfg.decode_kernel(1), partials=True), gemms)
-  b, l, d = x.shape
+  b, l, d = x_a.shape
   if action.e0.shape[1] != l:
-    raise ValueError(f"action tail kernel: {action.e0.shape[1]} time segments for {l} tokens "
-                     "(the action stream has one per token)")
+    raise ValueError(f"action layer kernels: {action.e0.shape[1]} time segments for {l} "
+                     "tokens (the action stream has one per token)")
+  e0 = action.e0.reshape(b * l, 6, d)
+  # The Pallas attentions' key splits come unmerged: the kernels after them merge them.
+  cross = dict(cfg.decode_kernel(1), partials=True)
+  if cfg.action_middle_kernel:
+    plan = action_middle.plan_for(d, block.self_attn.o.kernel.shape[0],
+                                  programs=cfg.action_tail_programs)
+    o = o if isinstance(o, decode_attention.Partials) else o.reshape(b * l, -1)
+    x, q = action_middle.apply(x_a.reshape(b * l, d), o, block.middle_weights(), e0,
+                               block.norm3.eps, block.cross_attn.norm_q.eps, plan, cfg.dtype)
+    c = attention.cross_attention(block.cross_attn._heads(q.reshape(b, l, d)), ctx_kv[0],
+                                  ctx_kv[1], action.ctx_len, impl, cross)
+  else:
+    x, c = block.attend_context(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
+                                cross, gemms)
+    x = x.reshape(b * l, d)
   plan = action_tail.plan_for(d, cfg.action_ffn_dim, programs=cfg.action_tail_programs)
   c = c if isinstance(c, decode_attention.Partials) else c.reshape(b * l, d)
-  x = action_tail.apply(x.reshape(b * l, d), c, block.tail_weights(),
-                        action.e0.reshape(b * l, 6, d), block.eps, plan, cfg.dtype)
+  x = action_tail.apply(x, c, block.tail_weights(), e0, block.eps, plan, cfg.dtype)
   return axes.constrain(x.reshape(b, l, d), ACT), slots_kv
 
 
@@ -273,9 +295,10 @@ def action_gemms(cfg: ModelConfig) -> dict[str, layers.Gemm]:
 
 
 def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg: ModelConfig,
-                           gemm: layers.Gemm | None = None):
+                           gemm: layers.Gemm | None = None, partials: bool = False):
   """Self-attention of the adaLN'd action tokens `h_BLD` over the cached prefix and
-  themselves: (o [B, L, H, K], the carried K/V)."""
+  themselves: (o [B, L, H, K], the carried K/V); `partials`: the Pallas kernel's key splits
+  unmerged (`decode_attention.Partials`), for a kernel after it to merge."""
   n_prefix = 4 * cfg.tokens_per_frame
   l = h_BLD.shape[1]
   q_layout = ((attention.ACTION, l),)
@@ -305,7 +328,8 @@ def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg
     q, own_kv, norms = (qk, 0), ((qk, 1), v_src), (None, None)
   prefix = tuple(x.astype(q[0].dtype) for x in slots_kv)
   o = attention.cached_attention(q, prefix, own_kv, impl, rope=(action.cos, action.sin),
-                                 decode=cfg.decode_kernel(0), norms=norms)
+                                 decode=dict(cfg.decode_kernel(0), partials=partials),
+                                 norms=norms)
   return o, slots_kv
 
 

@@ -114,6 +114,9 @@ class ModelConfig:
   # by this many programs (<= the GPU's SMs: all must be resident at once).
   action_tail_kernel: bool = False
   action_tail_programs: int = 128
+  # With it, the layer's middle too (the self-attention's split merge, o-projection,
+  # residual, norm3, cross q and its norm: `wam_jax.action_middle`), by as many programs.
+  action_middle_kernel: bool = False
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
@@ -160,6 +163,12 @@ class ModelConfig:
                                                                          self.action_gemm_kernel)):
       raise ValueError(f"{self.name}: action_tail_kernel runs the cross o and FFN GEMMs "
                        "itself (not with action_fused_residual or their action_gemm_kernel)")
+    if self.action_middle_kernel and not self.action_tail_kernel:
+      raise ValueError(f"{self.name}: action_middle_kernel hands its stream to the tail "
+                       "kernel (set action_tail_kernel too)")
+    if self.action_middle_kernel and {"o", "cross_q"} & set(self.action_gemm_kernel):
+      raise ValueError(f"{self.name}: action_middle_kernel runs the o and cross q GEMMs "
+                       "itself (not with their action_gemm_kernel)")
     if len(self.decode_splits) != 2 or min(self.decode_splits) < 1:
       raise ValueError(f"{self.name}: decode_splits={self.decode_splits} (self, cross), each >= 1")
     for field in ("align_source_block", "align_target_block", "student_block"):

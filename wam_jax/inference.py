@@ -86,10 +86,13 @@ STACK_KEEP = ("*/qkv/bias", "*/norm_qk/scale")
 # XLA copies each stacked matrix out before its GEMM (H200, session 32: 180 `memcpy128` an
 # Euler step, `plan` 38.1 ms against 29.3 with the matrices whole).
 MATRICES = ("*/kernel",)
-# With `action_tail_kernel`, the tail kernel's vectors stay whole too: a slice of a stack
-# handed to a Pallas call is a copy kernel of its own (deviceless: 3 a layer and step).
+# With `action_tail_kernel` (`action_middle_kernel`), that kernel's vectors stay whole too: a
+# slice of a stack handed to a Pallas call is a copy kernel of its own (deviceless: 3 a
+# layer and step for the tail).
 TAIL_KEEP = ("blocks/*/action/cross_attn/o/bias", "blocks/*/action/ffn/fc1/bias",
              "blocks/*/action/ffn/fc2/bias", "blocks/*/action/modulation")
+MIDDLE_KEEP = ("blocks/*/action/self_attn/o/bias", "blocks/*/action/norm3/*",
+               "blocks/*/action/cross_attn/q/bias", "blocks/*/action/cross_attn/norm_q/scale")
 PACKINGS = ("vectors", "none", "layers", "stack", "small", "norms")
 DEFAULT_PACKING = "vectors"
 
@@ -148,7 +151,8 @@ class Planner:
       names = _names(params)
       patterns = tuple(pack_keep) + {"norms": ("*/bias",), "vectors": STACK_KEEP + MATRICES,
                                      "layers": STACK_KEEP + MATRICES}.get(pack_weights, ())
-      patterns += TAIL_KEEP if model.config.action_tail_kernel else ()
+      patterns += (TAIL_KEEP if model.config.action_tail_kernel else ()) + (
+          MIDDLE_KEEP if model.config.action_middle_kernel else ())
       keep = [any(fnmatch.fnmatchcase(name, p) for p in patterns) for name in names]
       groups = [_layer(name) for name in names] if pack_weights == "layers" else None
       self.packing = packing = (
