@@ -99,8 +99,10 @@ def test_action_velocity_with_both_kernels_equals_unfused(dtype, impl, tol):
   plan = action_middle.plan_for(cfg.action_dim, cfg.attn_dim, programs=8)
   assert action_middle.supports(jnp.zeros((2 * cfg.action_horizon, cfg.action_dim)), first,
                                 plan) is None
+  # Pallas: the self-attention's keys in 2 splits, so the middle kernel merges them.
+  splits = {"decode_splits": (2, 1)} if impl == "pallas" else {}
   velocity_in_both_layouts(model, tol, action_tail_kernel=True, action_middle_kernel=True,
-                           action_tail_programs=8)
+                           action_tail_programs=8, **splits)
 
 
 def test_middle_kernel_config_is_checked():
