@@ -108,8 +108,7 @@ def _q(r, q_eps: float, programs: int):
 
 def _phases(plan: Plan, eps: float, q_eps: float, merge: bool) -> list[persistent.Phase]:
   P, p = persistent.Phase, plan.programs
-  first = [P(lambda r: persistent.merge(r["o_parts"], r["m_parts"], r["s_parts"], r["o"], p),
-             name="merge")] if merge else []
+  first = [persistent.merge_phase("o", p)] if merge else []
   return first + [
       P(lambda r: persistent.gemm_partials(r["o"], r["w_o"], r["p_o"], plan.o, p,
                                            r.get("o_slabs")),
@@ -132,14 +131,13 @@ def middle(x_MD, o, w: Weights, e0_M6D, eps: float, q_eps: float, plan: Plan | N
   why = supports(x_MD, w, plan)
   if why:
     raise ValueError(f"action middle: {why}")
-  merge = isinstance(o, Partials)
-  inputs = dict(x=x_MD.astype(jnp.float32),
-                **(dict(o_parts=o.o, m_parts=o.m, s_parts=o.s) if merge else dict(o=o)),
-                e0=e0_M6D, table=w.table, w_o=w.o.astype(dtype), o_bias=w.o_bias,
-                norm3_scale=w.norm3_scale, norm3_bias=w.norm3_bias, w_q=w.q.astype(dtype),
-                q_bias=w.q_bias, q_scale=w.q_scale)
+  o_in, outputs, merge = persistent.attention_input("o", o, m, dtype)
+  # Vectors go in as they are (the kernel widens them): a cast here is a kernel of its own.
+  inputs = dict(x=x_MD.astype(jnp.float32), **o_in, e0=e0_M6D, table=w.table,
+                w_o=w.o.astype(dtype), o_bias=w.o_bias, norm3_scale=w.norm3_scale,
+                norm3_bias=w.norm3_bias, w_q=w.q.astype(dtype), q_bias=w.q_bias,
+                q_scale=w.q_scale)
   s = jax.ShapeDtypeStruct
-  outputs = dict(o=s((m, inner), dtype)) if merge else {}
   outputs.update(p_o=s((plan.o.splits, m, d), jnp.float32), x1=s((m, d), jnp.float32),
                  h3=s((m, d), dtype), p_q=s((plan.q.splits, m, d), jnp.float32),
                  q=s((m, d), dtype))
@@ -156,6 +154,5 @@ def apply(x_MD, o, w: Weights, e0_M6D, eps: float, q_eps: float, plan: Plan | No
   plan = plan or plan_for(x_MD.shape[1], w.o.shape[0])
   if supports(x_MD, w, plan):
     return reference(x_MD, o, w, e0_M6D, eps, q_eps, dtype)
-  run = lambda fused: middle(x_MD, o, w, e0_M6D, eps, q_eps, plan, dtype=dtype, fused=fused,
-                             interpret=not fused)[:2]
-  return jax.lax.platform_dependent(cuda=lambda: run(True), default=lambda: run(False))
+  return persistent.on_device(lambda fused: middle(
+      x_MD, o, w, e0_M6D, eps, q_eps, plan, dtype=dtype, fused=fused, interpret=not fused)[:2])

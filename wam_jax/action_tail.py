@@ -28,6 +28,7 @@ from jax.experimental.pallas import triton as plgpu
 from wam_jax import decode_attention, layers, persistent
 
 Tiling = persistent.Tiling
+Partials = decode_attention.Partials
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,8 +53,8 @@ def plan_for(d: int, f: int, programs: int = 128, block_n: int = 32, block_k: in
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Weights:
-  """One layer's tail parameters: kernels [I, N] bf16, biases [N], the modulation table
-  [6, D] fp32 (rows 3-5: adaLN 2's shift and scale, the FFN gate)."""
+  """One layer's tail parameters: kernels [I, N], biases [N], the modulation table [6, D]
+  (rows 3-5: adaLN 2's shift and scale, the FFN gate; vectors widened to fp32 on chip)."""
 
   cross_o: jax.Array
   cross_o_bias: jax.Array
@@ -129,13 +130,9 @@ def _out(r, plan: Plan):
   persistent.rows(r["x"].shape[0], plan.programs, body)
 
 
-Partials = decode_attention.Partials
-
-
 def _phases(plan: Plan, eps: float, merge: bool) -> list[persistent.Phase]:
   P, p = persistent.Phase, plan.programs
-  first = [P(lambda r: persistent.merge(r["o_parts"], r["m_parts"], r["s_parts"], r["c"], p),
-             name="merge")] if merge else []
+  first = [persistent.merge_phase("c", p)] if merge else []
   up_at = len(first) + 2  # the up phase's index: W_2's loads go out once it has run
   return first + [
       P(lambda r: persistent.gemm_partials(r["c"], r["cross_o"], r["p1"], plan.cross_o, p,
@@ -161,15 +158,13 @@ def tail(x_MD, c, w: Weights, e0_M6D, eps: float, plan: Plan | None = None, *,
   why = supports(x_MD, w, plan)
   if why:
     raise ValueError(f"action tail: {why}")
-  merge = isinstance(c, Partials)
+  c_in, outputs, merge = persistent.attention_input("c", c, m, dtype)
   # Vectors go in as they are (the kernel widens them): a cast here is a kernel of its own.
-  inputs = dict(x=x_MD.astype(jnp.float32),
-                **(dict(o_parts=c.o, m_parts=c.m, s_parts=c.s) if merge else dict(c=c)),
-                e0=e0_M6D, table=w.table, cross_o=w.cross_o.astype(dtype),
-                cross_o_bias=w.cross_o_bias, up=w.up.astype(dtype), up_bias=w.up_bias,
-                down=w.down.astype(dtype), down_bias=w.down_bias)
+  inputs = dict(x=x_MD.astype(jnp.float32), **c_in, e0=e0_M6D, table=w.table,
+                cross_o=w.cross_o.astype(dtype), cross_o_bias=w.cross_o_bias,
+                up=w.up.astype(dtype), up_bias=w.up_bias, down=w.down.astype(dtype),
+                down_bias=w.down_bias)
   s = jax.ShapeDtypeStruct
-  outputs = dict(c=s((m, d), dtype)) if merge else {}
   outputs.update(p1=s((plan.cross_o.splits, m, d), jnp.float32), x2=s((m, d), jnp.float32),
                  h2=s((m, d), dtype), f=s((m, f), dtype),
                  p4=s((plan.down.splits, m, d), jnp.float32), out=s((m, d), jnp.float32))
@@ -178,6 +173,7 @@ def tail(x_MD, c, w: Weights, e0_M6D, eps: float, plan: Plan | None = None, *,
                                    name="action_tail", fused=fused, interpret=interpret)
   return outs["out"], timeouts
 
+
 def apply(x_MD, c_MD, w: Weights, e0_M6D, eps: float, plan: Plan | None = None,
           dtype=jnp.bfloat16) -> jax.Array:
   """The fused kernel on CUDA, its phases interpreted elsewhere (CPU tests), `reference`
@@ -185,6 +181,5 @@ def apply(x_MD, c_MD, w: Weights, e0_M6D, eps: float, plan: Plan | None = None,
   plan = plan or plan_for(x_MD.shape[1], w.up.shape[1])
   if supports(x_MD, w, plan):
     return reference(x_MD, c_MD, w, e0_M6D, eps, dtype)
-  run = lambda fused: tail(x_MD, c_MD, w, e0_M6D, eps, plan, dtype=dtype, fused=fused,
-                           interpret=not fused)[0]
-  return jax.lax.platform_dependent(cuda=lambda: run(True), default=lambda: run(False))
+  return persistent.on_device(lambda fused: tail(
+      x_MD, c_MD, w, e0_M6D, eps, plan, dtype=dtype, fused=fused, interpret=not fused)[0])

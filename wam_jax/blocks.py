@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from wam_jax import (action_middle, action_tail, attention, axes, decode_attention, layers, residual_norm, rope,
-                     row_gemm)
+from wam_jax import (action_middle, action_tail, attention, axes, decode_attention, layers,
+                     residual_norm, rope, row_gemm)
 from wam_jax.configs import ModelConfig
 
 ACT = (axes.BATCH, axes.SEQ, axes.EMBED)
@@ -163,8 +163,7 @@ class DiTBlock(nnx.Module):
   def tail_weights(self) -> action_tail.Weights:
     """The weights of `finish` after the cross-attention core, for `action_tail`."""
     o, fc1, fc2 = self.cross_attn.o, self.ffn.fc1, self.ffn.fc2
-    bias = lambda lin: (jnp.zeros(lin.kernel.shape[-1:], lin.kernel.dtype) if lin.bias is None
-                        else lin.bias[...])
+    bias = lambda lin: _bias(lin, lin.kernel.shape[-1])
     return action_tail.Weights(o.kernel[...], bias(o), fc1.kernel[...], bias(fc1),
                                fc2.kernel[...], bias(fc2), self.modulation[...])
 
@@ -172,8 +171,7 @@ class DiTBlock(nnx.Module):
     """The weights of `attend_context` around its cross-attention core, for
     `action_middle`."""
     o, q = self.self_attn.o, self.cross_attn.q
-    bias = lambda lin: (jnp.zeros(lin.kernel.shape[-1:], lin.kernel.dtype) if lin.bias is None
-                        else lin.bias[...])
+    bias = lambda lin: _bias(lin, lin.kernel.shape[-1])
     return action_middle.Weights(o.kernel[...], bias(o), self.norm3.scale[...],
                                  self.norm3.bias[...], q.kernel[...], bias(q),
                                  self.cross_attn.norm_q.scale[...], self.modulation[...])
@@ -248,7 +246,9 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
   slots (`cfg.action_kv_slots`, XLA or cuDNN attention) — by H_a slots whose tail this step
   overwrites with its own K/V: in place inside the Euler loop, where a concatenation would
   rewrite all 4P + H_a rows of every layer at every step. The Pallas kernel instead reads
-  the prefix and the step's own K/V where they lie. Returns (x_a, the carried K/V).
+  the prefix and the step's own K/V where they lie. With `cfg.action_tail_kernel` (and
+  `action_middle_kernel`) what follows the self-attention runs as persistent kernels
+  (`wam_jax.persistent`). Returns (x_a, the carried K/V).
   """
   mod = block.mod(action.e0)
   h = layers.adaln(x_a, mod[0], mod[1], block.eps)

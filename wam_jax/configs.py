@@ -158,9 +158,8 @@ class ModelConfig:
     if len(self.action_gemm_blocks) != 5 or min(self.action_gemm_blocks) < 1:
       raise ValueError(f"{self.name}: action_gemm_blocks={self.action_gemm_blocks} (block_n, "
                        "block_k, warps, stages, programs), each >= 1")
-    if self.action_tail_kernel and (self.action_fused_residual or {"cross_o", "ffn_up",
-                                                                     "ffn_down"} & set(
-                                                                         self.action_gemm_kernel)):
+    tail_gemms = {"cross_o", "ffn_up", "ffn_down"} & set(self.action_gemm_kernel)
+    if self.action_tail_kernel and (self.action_fused_residual or tail_gemms):
       raise ValueError(f"{self.name}: action_tail_kernel runs the cross o and FFN GEMMs "
                        "itself (not with action_fused_residual or their action_gemm_kernel)")
     if self.action_middle_kernel and not self.action_tail_kernel:

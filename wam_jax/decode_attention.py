@@ -219,8 +219,9 @@ def _merge_kernel(o_ref, m_ref, s_ref, out_ref, *, splits):
 @dataclasses.dataclass(frozen=True)
 class Partials:
   """The key splits' unmerged output (`attend(partials=True)`): o [B, H, J, L, K]
-  unnormalised, m and s [B, H, J, L] fp32, for a kernel that merges them itself
-  (`action_tail`: one phase instead of XLA's 2-3 kernels)."""
+  unnormalised, m and s [B, H, J, L] fp32, for a kernel that merges them itself (the
+  persistent kernels of `action_middle` / `action_tail`: a phase instead of XLA's 2-3
+  kernels)."""
 
   o: jax.Array
   m: jax.Array

@@ -32,6 +32,8 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
+from wam_jax import decode_attention
+
 SPIN_LIMIT = 1 << 16  # polls of a barrier (~1 us each) before a program gives up, counted
 
 
@@ -165,6 +167,29 @@ def merge(o_ref, m_ref, s_ref, out_ref, programs: int):
       den = sum(s_ref[bi, hi, s, sl] * w_s for s, w_s in enumerate(w))
       out_ref[pl.ds(bi * l + ri * rb, rb), pl.ds(hi * k, k)] = (
           acc / jnp.maximum(den, 1e-30)[:, None]).astype(out_ref.dtype)
+
+
+def attention_input(name: str, x, rows: int, dtype):
+  """An attention output as kernel inputs: split partials
+  (`decode_attention.Partials`) as their three arrays, with a first phase to merge them
+  into the scratch output `name` [rows, H * K] (`merge_phase`), or the array itself as
+  input `name`. -> (inputs, scratch outputs, merged in the kernel)."""
+  if not isinstance(x, decode_attention.Partials):
+    return {name: x}, {}, False
+  width = x.o.shape[1] * x.o.shape[-1]
+  return (dict(o_parts=x.o, m_parts=x.m, s_parts=x.s),
+          {name: jax.ShapeDtypeStruct((rows, width), dtype)}, True)
+
+
+def merge_phase(name: str, programs: int) -> Phase:
+  return Phase(lambda r: merge(r["o_parts"], r["m_parts"], r["s_parts"], r[name], programs),
+               name="merge")
+
+
+def on_device(run):
+  """`run(fused=True)` on CUDA, `run(fused=False)` elsewhere (its phases interpreted: CPU
+  tests)."""
+  return jax.lax.platform_dependent(cuda=lambda: run(True), default=lambda: run(False))
 
 
 def barrier(sem_ref, target: int) -> jax.Array:
