@@ -275,6 +275,12 @@ def call(phases: list[Phase], inputs: Mapping[str, jax.Array],
     if interpret:
       raise ValueError(f"{name}: the fused kernel's spin barriers cannot run interpreted "
                        "(programs run one after another): fused=False")
+    device = jax.devices()[0]
+    sms = getattr(device, "core_count", None) if device.platform == "gpu" else None
+    if sms is not None and programs > sms:
+      raise ValueError(f"{name}: {programs} programs on a {device.device_kind} of {sms} SMs: "
+                       "not all resident at once, its grid barriers would never open "
+                       "(set action_tail_programs <= the SMs)")
     outs = pl.pallas_call(
         functools.partial(_fused_kernel, phases=tuple(phases), inputs=in_names,
                           outputs=out_names, programs=programs),
