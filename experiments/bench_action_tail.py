@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import time
 
 import jax
 import jax.numpy as jnp
@@ -28,6 +27,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 from experiments import benchlog
+from experiments.bench_loop_gemm import pass_seconds
 from wam_jax import action_tail, persistent
 
 DEFAULT_VARIANTS = ("xla", "fused", "phases", "fused:warps=8", "fused:bk=64",
@@ -121,20 +121,19 @@ def main(a: Args) -> list[dict]:
       else:
         one = layer_fn(a, impl, opts)
 
-        def one_pass(x, w):
-          timeouts = jnp.int32(0)
-          for layer in w:  # c, the cross-attention output, from the stream: not loop-invariant
-            x, t = one(x, x, layer, e0)
-            timeouts = timeouts + t
-          return x, timeouts
+        def looped(x, w, steps):  # the weights an argument, not constants of the program
+          def one_pass(_, carry):  # carry: (stream, barrier timeouts so far)
+            y, timeouts = carry
+            for layer in w:  # c, the cross-attention output, from the stream: not
+              y, t = one(y, y, layer, e0)  # loop-invariant
+              timeouts = timeouts + t
+            return y, timeouts
+          return jax.lax.fori_loop(0, steps, one_pass, (x, jnp.int32(0)))
 
-        looped = lambda x, w, steps: jax.lax.fori_loop(
-            0, steps, lambda _, carry: (lambda y, t: (y, carry[1] + t))(*one_pass(carry[0], w)),
-            (x, jnp.int32(0)))
         compiled = jax.jit(looped).lower(x, weights, 1).compile()
         got, timeouts = compiled(x, weights, 1)
         got = np.asarray(got)
-        us = 1e6 * _pass_s(a, lambda s: compiled(x, weights, s)) / a.layers
+        us = 1e6 * pass_seconds(lambda s: compiled(x, weights, s), a.steps, a.calls) / a.layers
         ref = got if ref is None else ref
         row.update(layer_mb=round(layer_bytes / 1e6, 1), floor_us_per_layer=round(floor_us, 2),
                    us_per_layer=round(us, 2), tb_s=round(layer_bytes / us / 1e6, 2),
@@ -145,19 +144,6 @@ def main(a: Args) -> list[dict]:
       row["error"] = f"{type(e).__name__}: {str(e)[:400]}"
     rows.append(benchlog.emit(row, a.out))
   return rows
-
-
-def _pass_s(a: Args, call) -> float:
-  def median_s(steps: int) -> float:
-    jax.block_until_ready(call(steps))
-    times = []
-    for _ in range(a.calls):
-      t0 = time.perf_counter()
-      jax.block_until_ready(call(steps))
-      times.append(time.perf_counter() - t0)
-    return float(np.median(times))
-  r1, r2 = a.steps
-  return (median_s(r2) - median_s(r1)) / (r2 - r1)
 
 
 def _time_barriers(a: Args, opts: dict) -> dict:
@@ -171,7 +157,7 @@ def _time_barriers(a: Args, opts: dict) -> dict:
   looped = lambda steps: jax.lax.fori_loop(0, steps, lambda _, t: one_pass(t), jnp.int32(0))
   compiled = jax.jit(looped).lower(1).compile()
   timeouts = int(compiled(1))
-  us = 1e6 * _pass_s(a, compiled) / a.layers
+  us = 1e6 * pass_seconds(compiled, a.steps, a.calls) / a.layers
   return dict(barriers=n, programs=programs, us_per_kernel=round(us, 2), timeouts=timeouts)
 
 

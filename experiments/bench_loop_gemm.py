@@ -154,17 +154,23 @@ def run_variant(a: Args, variant: str, x, weights, options) -> tuple[float, np.n
   looped = lambda x, w, steps: jax.lax.fori_loop(0, steps, lambda _, x: one(x, w), x)
   compiled = jax.jit(looped, compiler_options=options).lower(x, weights, 1).compile()
   one_pass = np.asarray(compiled(x, weights, 1), np.float32)
+  return pass_seconds(lambda steps: compiled(x, weights, steps), a.steps, a.calls), one_pass
 
-  def median_s(steps: int) -> float:
-    jax.block_until_ready(compiled(x, weights, steps))
+
+def pass_seconds(call, steps: tuple[int, int], calls: int) -> float:
+  """(t(R2) - t(R1)) / (R2 - R1) of `call(R)`, a program looping R passes, medians of
+  `calls` timed calls each after a warm one: one pass without the call's host time."""
+  def median_s(r: int) -> float:
+    jax.block_until_ready(call(r))
     times = []
-    for _ in range(a.calls):
-      t0 = time.perf_counter(); jax.block_until_ready(compiled(x, weights, steps))
+    for _ in range(calls):
+      t0 = time.perf_counter()
+      jax.block_until_ready(call(r))
       times.append(time.perf_counter() - t0)
     return float(np.median(times))
 
-  r1, r2 = a.steps
-  return (median_s(r2) - median_s(r1)) / (r2 - r1), one_pass
+  r1, r2 = steps
+  return (median_s(r2) - median_s(r1)) / (r2 - r1)
 
 
 def main(a: Args) -> list[dict]:

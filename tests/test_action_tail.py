@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from wam_jax import action_tail, attention, blocks, configs, decode_attention, layers
+from wam_jax import action_tail, attention, blocks, configs, decode_attention, layers, persistent
 from test_residual_norm import _model, velocity_in_both_layouts
 
 M, D, F = 16, 64, 128
@@ -95,7 +95,7 @@ def test_refusals_name_the_problem():
   with pytest.raises(ValueError, match="cannot run interpreted"):
     action_tail.tail(x, c, w, e0, 1e-6, plan, interpret=True)
   bad = action_tail.plan_for(D, F, programs=8, block_n=16, block_k=16)
-  bad = action_tail.Plan(8, action_tail.Tiling(64, 64, 24, 16), bad.up, bad.down)
+  bad = action_tail.Plan(8, persistent.Tiling(64, 64, 24, 16), bad.up, bad.down)
   assert "powers of two" in action_tail.supports(x, w, bad)
 
 

@@ -90,7 +90,7 @@ def _x1(r, eps: float, programs: int):
     gate = r["table"][2, :].astype(jnp.float32) + r["e0"][row, 2, :].astype(jnp.float32)
     x1 = r["x"][row, :] + persistent.projection(r["p_o"], r["o_bias"], row,
                                                  r["h3"].dtype) * gate
-    h = persistent.layer_norm(x1, eps) * r["norm3_scale"][...].astype(jnp.float32) + r[
+    h = layers.layer_norm(x1, eps) * r["norm3_scale"][...].astype(jnp.float32) + r[
         "norm3_bias"][...].astype(jnp.float32)
     r["x1"][row, :] = x1
     r["h3"][row, :] = h.astype(r["h3"].dtype)
@@ -101,8 +101,8 @@ def _q(r, q_eps: float, programs: int):
   """4: q = RMSNorm of the cross q projection, in fp32 from its bf16 rounding."""
   def body(row):
     y = persistent.projection(r["p_q"], r["q_bias"], row, r["q"].dtype)
-    n = y * jax.lax.rsqrt(jnp.mean(y * y) + q_eps)
-    r["q"][row, :] = (n * r["q_scale"][...].astype(jnp.float32)).astype(r["q"].dtype)
+    scale = r["q_scale"][...].astype(jnp.float32)
+    r["q"][row, :] = layers.rms_norm(y, scale, q_eps).astype(r["q"].dtype)
   persistent.rows(r["x"].shape[0], programs, body)
 
 

@@ -27,7 +27,6 @@ from jax.experimental.pallas import triton as plgpu
 
 from wam_jax import decode_attention, layers, persistent
 
-Tiling = persistent.Tiling
 Partials = decode_attention.Partials
 
 
@@ -36,9 +35,9 @@ class Plan:
   """Programs and tilings (`plan_for`)."""
 
   programs: int
-  cross_o: Tiling
-  up: Tiling
-  down: Tiling
+  cross_o: persistent.Tiling
+  up: persistent.Tiling
+  down: persistent.Tiling
   num_warps: int = 4
 
 
@@ -104,7 +103,7 @@ def _norm(r, plan: Plan, eps: float):
   def body(row):
     x2 = r["x"][row, :] + persistent.projection(r["p1"], r["cross_o_bias"], row,
                                                  r["h2"].dtype)
-    h = persistent.layer_norm(x2, eps) * (1.0 + _mod(r, row, 4)) + _mod(r, row, 3)
+    h = layers.layer_norm(x2, eps) * (1.0 + _mod(r, row, 4)) + _mod(r, row, 3)
     r["x2"][row, :] = x2
     r["h2"][row, :] = h.astype(r["h2"].dtype)
   persistent.rows(r["x"].shape[0], plan.programs, body)
@@ -116,9 +115,8 @@ def _up(r, plan: Plan):
 
   def store(item, col, split, acc):
     cols = pl.ds(col * t.block_n, t.block_n)
-    dtype = r["f"].dtype
-    y = (acc.astype(dtype) + r["up_bias"][cols].astype(dtype)).astype(jnp.float32)
-    r["f"][:, cols] = layers.gelu_tanh(y).astype(dtype)
+    y = persistent.round_bias(acc, r["up_bias"][cols], r["f"].dtype)
+    r["f"][:, cols] = layers.gelu_tanh(y).astype(r["f"].dtype)
   persistent.gemm(r["h2"], r["up"], t, plan.programs, store, r.get("up_slabs"))
 
 

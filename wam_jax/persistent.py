@@ -128,25 +128,21 @@ def gemm_partials(a_ref, w_ref, p_ref, t: Tiling, programs: int, prefetched=None
   gemm(a_ref, w_ref, t, programs, store, prefetched)
 
 
+def round_bias(y, bias, dtype) -> jax.Array:
+  """A product as `layers.affine` rounds it: to `dtype`, then its bias added in `dtype`;
+  returned in fp32."""
+  return (y.astype(dtype) + bias.astype(dtype)).astype(jnp.float32)
+
+
 def projection(p_ref, bias_ref, row, dtype) -> jax.Array:
-  """A split-K projection's row as `layers.affine` rounds it: the splits' sum, then its bias,
-  in `dtype`; returned in fp32."""
-  y = jnp.sum(p_ref[:, row, :], axis=0)
-  return (y.astype(dtype) + bias_ref[...].astype(dtype)).astype(jnp.float32)
-
-
-def layer_norm(x_D, eps: float) -> jax.Array:
-  mean = jnp.mean(x_D)
-  c = x_D - mean
-  return c * jax.lax.rsqrt(jnp.mean(c * c) + eps)
+  """A split-K projection's row: the splits' sum, `round_bias`ed."""
+  return round_bias(jnp.sum(p_ref[:, row, :], axis=0), bias_ref[...], dtype)
 
 
 def rows(m: int, programs: int, body):
   """A row phase: `body(row)` for each of m rows, a program a row."""
-  p = pl.program_id(0)
-  for r in range(pl.cdiv(m, programs)):
-    row = p + r * programs
-    pl.when(row < m)(lambda row=row: body(row))
+  for row, present in items(m, programs):
+    pl.when(present)(lambda row=row: body(row))
 
 
 def merge(o_ref, m_ref, s_ref, out_ref, programs: int):
