@@ -69,8 +69,9 @@ def pct(xs, q):
 
 
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
-                "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits", "max_block", "merge",
-                "own", "fused", "gelu", "norm", "gemm", "gblocks", "rsplits", "tail", "middle", "xla_*")
+                "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits", "max_block",
+                "merge", "own", "fused", "gelu", "norm", "gemm", "gblocks", "rsplits", "tail",
+                "middle", "head", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -124,6 +125,8 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["action_tail_kernel"] = bool(int(value))
     elif key == "middle":  # 1 (with tail=1): the layer's middle too (`action_middle`)
       overrides["action_middle_kernel"] = bool(int(value))
+    elif key == "head":  # 1 (with tail=1): the layer's head too (`action_head`)
+      overrides["action_head_kernel"] = bool(int(value))
     elif key == "rsplits":  # their split-K GEMMs' splits: "o,cross,ffn"
       overrides["action_residual_splits"] = tuple(int(v) for v in value.split(","))
     else:

@@ -43,18 +43,19 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # XLA loop (`B`) 33.5; H200 29.3 against 30.4, then in the other order 29.7 and 29.9 against
 # 31.7 and 31.9; stacking the matrices too cost +7.7 ms (each copied out before its GEMM).
 # Session 33: `P pack=layers` (806 buffers) 31.5 against 30.7 on an H100, compile 19.5 s
-# against 34.8; `P gemm=all` (the loop GEMMs in Pallas) 32.4 against 28.9 on an H200. So:
-# `P`, `P pack=none` and `B`, traced (`trace_plan.launch` splits the host time before the
-# first kernel). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all 1,299
+# against 34.8; `P gemm=all` (the loop GEMMs in Pallas) 32.4 against 28.9 on an H200.
+# Sessions 34 and 36 built the action layer's tail, middle and head as persistent Pallas
+# kernels (deviceless: 5 kernels a layer instead of 17, still unmeasured): so by default
+# `P tail=1 middle=1 head=1`, `P tail=1 middle=1` and `P`, traced (`trace_plan.launch`
+# splits the host time before the first kernel). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all 1,299
 # buffers against one handed 100 (its first row). XLA's exhaustive Triton tiling search
 # (`xla_gpu_exhaustive_tiling_search=true`) needs a call of its own: after other variants
 # its compile took as long as theirs (30 s) and it timed +0.8 ms, most likely from the in-
 # process autotuning results of the variants before; alone (session 33, H200) its process
 # did not finish within 330 s, so it is no serving option.
 if (( $# == 0 )); then
-  B="serve=1 instruction=1 loop_impl=xla"
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P" "$P pack=none" "$B"
+  set -- "$P tail=1 middle=1 head=1" "$P tail=1 middle=1" "$P"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations

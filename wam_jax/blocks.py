@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from wam_jax import (action_middle, action_tail, attention, axes, decode_attention, layers,
-                     residual_norm, rope, row_gemm)
+from wam_jax import (action_head, action_middle, action_tail, attention, axes,
+                     decode_attention, layers, residual_norm, rope, row_gemm)
 from wam_jax.configs import ModelConfig
 
 ACT = (axes.BATCH, axes.SEQ, axes.EMBED)
@@ -167,6 +167,13 @@ class DiTBlock(nnx.Module):
     return action_tail.Weights(o.kernel[...], bias(o), fc1.kernel[...], bias(fc1),
                                fc2.kernel[...], bias(fc2), self.modulation[...])
 
+  def head_weights(self) -> action_head.Weights:
+    """The weights of `qkv` before the rotation, for `action_head` (serving layout: fused
+    q|k|v and joint q/k norms)."""
+    qkv = self.self_attn.qkv
+    return action_head.Weights(qkv.kernel[...], _bias(qkv, qkv.kernel.shape[-1]),
+                               self.self_attn.norm_qk.scale[...], self.modulation[...])
+
   def middle_weights(self) -> action_middle.Weights:
     """The weights of `attend_context` around its cross-attention core, for
     `action_middle`."""
@@ -248,23 +255,32 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
   rewrite all 4P + H_a rows of every layer at every step. The Pallas kernel instead reads
   the prefix and the step's own K/V where they lie. With `cfg.action_tail_kernel` (and
   `action_middle_kernel`) what follows the self-attention runs as persistent kernels
-  (`wam_jax.persistent`). Returns (x_a, the carried K/V).
+  (`wam_jax.persistent`), and with `action_head_kernel` what comes before it. Returns
+  (x_a, the carried K/V).
   """
+  b, l, d = x_a.shape
+  if cfg.action_tail_kernel and action.e0.shape[1] != l:
+    raise ValueError(f"action layer kernels: {action.e0.shape[1]} time segments for {l} "
+                     "tokens (the action stream has one per token)")
+  e0 = action.e0.reshape(b * l, 6, d) if cfg.action_tail_kernel else None
   mod = block.mod(action.e0)
-  h = layers.adaln(x_a, mod[0], mod[1], block.eps)
   gemms = action_gemms(cfg)
+  attn = block.self_attn
+  head = cfg.action_head_kernel and attn.qkv is not None  # fused q|k|v: the serving layout
+  if head:  # q|k|v straight from the stream, its q and k planes normed
+    plan = action_head.plan_for(d, attn.qkv.sizes[0], programs=cfg.action_tail_programs)
+    h = action_head.apply(x_a.reshape(b * l, d), block.head_weights(), e0, block.eps,
+                          tuple(float(e[0]) for e in attn.norm_qk.eps), plan,
+                          cfg.dtype).reshape(b, l, -1)
+  else:
+    h = layers.adaln(x_a, mod[0], mod[1], block.eps)
   o, slots_kv = _action_self_attention(block, h, action, slots_kv, cfg, gemms.get("qkv"),
-                                       partials=cfg.action_middle_kernel)
+                                       partials=cfg.action_middle_kernel, head=head)
   impl = cfg.action_attention_impl or cfg.attention_impl
   if not cfg.action_tail_kernel:
     x_a = block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
                        cfg.decode_kernel(1), gemms)
     return x_a, slots_kv
-  b, l, d = x_a.shape
-  if action.e0.shape[1] != l:
-    raise ValueError(f"action layer kernels: {action.e0.shape[1]} time segments for {l} "
-                     "tokens (the action stream has one per token)")
-  e0 = action.e0.reshape(b * l, 6, d)
   # The Pallas attentions' key splits come unmerged: the kernels after them merge them.
   cross = dict(cfg.decode_kernel(1), partials=True)
   if cfg.action_middle_kernel:
@@ -295,10 +311,12 @@ def action_gemms(cfg: ModelConfig) -> dict[str, layers.Gemm]:
 
 
 def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg: ModelConfig,
-                           gemm: layers.Gemm | None = None, partials: bool = False):
+                           gemm: layers.Gemm | None = None, partials: bool = False,
+                           head: bool = False):
   """Self-attention of the adaLN'd action tokens `h_BLD` over the cached prefix and
   themselves: (o [B, L, H, K], the carried K/V); `partials`: the Pallas kernel's key splits
-  unmerged (`decode_attention.Partials`), for a kernel after it to merge."""
+  unmerged (`decode_attention.Partials`), for a kernel after it to merge. `head`: h is
+  instead `action_head`'s q|k|v [B, L, 3 I], q and k normed."""
   n_prefix = 4 * cfg.tokens_per_frame
   l = h_BLD.shape[1]
   q_layout = ((attention.ACTION, l),)
@@ -320,7 +338,10 @@ def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg
   attn = block.self_attn
   normed = (cfg.action_norm_kernel and attn.qkv is not None
             and _norm_gemm(attn.qkv, attn.norm_qk, h_BLD, 3, cfg))
-  if normed:
+  if head:
+    y = h_BLD.reshape(-1, l, 3, attn.qkv.sizes[0] // cfg.head_dim, cfg.head_dim)
+    q, own_kv, norms = (y, 0), ((y, 1), (y, 2)), (None, None)
+  elif normed:
     y, (q_norm, k_norm) = normed
     q, own_kv, norms = (y, 0), ((y, 1), (y, 2)), (q_norm, k_norm)
   else:

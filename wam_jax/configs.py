@@ -117,6 +117,9 @@ class ModelConfig:
   # With it, the layer's middle too (the self-attention's split merge, o-projection,
   # residual, norm3, cross q and its norm: `wam_jax.action_middle`), by as many programs.
   action_middle_kernel: bool = False
+  # With the tail kernel and the Pallas loop, the layer's head too (adaLN 1, q|k|v, the q
+  # and k norms: `wam_jax.action_head`), by as many programs.
+  action_head_kernel: bool = False
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
@@ -168,6 +171,13 @@ class ModelConfig:
     if self.action_middle_kernel and {"o", "cross_q"} & set(self.action_gemm_kernel):
       raise ValueError(f"{self.name}: action_middle_kernel runs the o and cross q GEMMs "
                        "itself (not with their action_gemm_kernel)")
+    if self.action_head_kernel and (not self.action_tail_kernel or self.action_kv_slots):
+      raise ValueError(f"{self.name}: action_head_kernel hands q|k|v to the Pallas decode "
+                       "kernel, its stream to the tail kernel (set action_tail_kernel and "
+                       "action_attention_impl='pallas')")
+    if self.action_head_kernel and (self.action_norm_kernel or "qkv" in self.action_gemm_kernel):
+      raise ValueError(f"{self.name}: action_head_kernel runs the q|k|v GEMM and its norms "
+                       "itself (not with action_norm_kernel or its action_gemm_kernel)")
     if len(self.decode_splits) != 2 or min(self.decode_splits) < 1:
       raise ValueError(f"{self.name}: decode_splits={self.decode_splits} (self, cross), each >= 1")
     for field in ("align_source_block", "align_target_block", "student_block"):

@@ -93,11 +93,11 @@ def slab(w_ref, t: Tiling, item) -> list[jax.Array]:
 
 
 def slabs(w_ref, t: Tiling, programs: int):
-  """A `Phase.prefetch` of this program's slab of `t` where it has a single item (more
-  would not fit in registers; their loads stay in the phase)."""
-  if pl.cdiv(t.items, programs) != 1:
-    return None
-  return [slab(w_ref, t, item) for item, _ in items(t.items, programs)]
+  """A `Phase.prefetch` of this program's first slab of `t` (more would not fit in
+  registers; the later rounds' loads stay in the phase). A program without an item loads
+  the last one's, never used: no load past the weights."""
+  item, _ = items(t.items, programs)[0]
+  return [slab(w_ref, t, jnp.minimum(item, t.items - 1))]
 
 
 def product(a_ref, chunks, t: Tiling, item) -> jax.Array:
@@ -117,7 +117,7 @@ def gemm(a_ref, w_ref, t: Tiling, programs: int, epilogue, prefetched=None):
   for r, (item, present) in enumerate(items(t.items, programs)):
     @pl.when(present)
     def _():
-      chunks = prefetched[r] if prefetched is not None else slab(w_ref, t, item)
+      chunks = prefetched[r] if prefetched and r < len(prefetched) else slab(w_ref, t, item)
       epilogue(item, item % t.tiles, item // t.tiles, product(a_ref, chunks, t, item))
 
 
