@@ -10,7 +10,7 @@ from wam_jax import action_head, blocks, configs, layers
 from test_residual_norm import _model, velocity_in_both_layouts
 
 M, D, I = 16, 64, 96  # I = 3 x 32: the norm phase's rows come in chunks, as 3072 does
-EPS = (1e-6, 1e-5)
+EPS = (1e-6, 0.1)  # apart enough that a plane normed with the other eps fails
 
 
 def _weights(dtype, seed=0):
@@ -62,7 +62,7 @@ def test_phases_equal_the_reference_fp32(programs):
                                  interpret=True)
   np.testing.assert_allclose(y, want, rtol=1e-5, atol=1e-5)
   rms = jnp.sqrt(jnp.mean(jnp.square(y[:, :2 * I].reshape(M, 2, I) / w.qk_scale), -1))
-  np.testing.assert_allclose(rms, 1.0, rtol=1e-4)  # q and k normed, v not
+  np.testing.assert_allclose(rms[:, 0], 1.0, rtol=1e-4)  # q normed (k: its eps is large)
   assert int(timeouts) == 0 and float(jnp.abs(y[:, 2 * I:]).max()) > 2.0
 
 
