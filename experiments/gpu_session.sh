@@ -47,12 +47,12 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # Sessions 34 and 36 built the action layer's tail, middle and head as persistent Pallas
 # kernels (deviceless: 5 kernels a layer instead of 17, still unmeasured): so by default
 # `P tail=1 middle=1 head=1`, `P tail=1 middle=1` and `P`, traced (`trace_plan.launch`
-# splits the host time before the first kernel). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all 1,299
-# buffers against one handed 100 (its first row). XLA's exhaustive Triton tiling search
-# (`xla_gpu_exhaustive_tiling_search=true`) needs a call of its own: after other variants
-# its compile took as long as theirs (30 s) and it timed +0.8 ms, most likely from the in-
-# process autotuning results of the variants before; alone (session 33, H200) its process
-# did not finish within 330 s, so it is no serving option.
+# splits the host time before the first kernel). `bench_dispatch` (DISPATCH=1, on by
+# default) times a no-op handed all 1,299 buffers against one handed 100 (its first row).
+# XLA's exhaustive Triton tiling search (`xla_gpu_exhaustive_tiling_search=true`) needs a
+# call of its own: after other variants its compile took as long as theirs (30 s) and it
+# timed +0.8 ms, most likely from the in-process autotuning results of the variants before;
+# alone (session 33, H200) its process did not finish within 330 s: no serving option.
 if (( $# == 0 )); then
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
   set -- "$P tail=1 middle=1 head=1" "$P tail=1 middle=1" "$P"
