@@ -59,8 +59,8 @@ def reference(x_MD, w: Weights, e0_M6D, eps: float, qk_eps: tuple[float, float],
   """The head in jnp, as `DiTBlock.qkv` computes it before the rotation: y [M, 3 I]
   `dtype`, its q and k planes normed."""
   m, d = x_MD.shape
-  mod = lambda k: (w.table[k] + e0_M6D[:, k].astype(jnp.float32))[None, None]
-  h = layers.adaln(x_MD[None].astype(jnp.float32), mod(0)[0], mod(1)[0], eps)
+  mod = lambda k: (w.table[k] + e0_M6D[:, k].astype(jnp.float32))[None]  # [1, M, D]
+  h = layers.adaln(x_MD[None].astype(jnp.float32), mod(0), mod(1), eps)
   y = layers.affine(h[0], w.qkv, w.qkv_bias, dtype)
   inner = w.qk_scale.shape[-1]
   qk = jnp.stack([layers.rms_norm(y[:, g * inner:(g + 1) * inner], w.qk_scale[g], qk_eps[g])
@@ -86,8 +86,7 @@ def supports(x_MD, w: Weights, plan: Plan) -> str | None:
 def _adaln(r, eps: float, programs: int):
   """0: h1 = adaLN 1 of x."""
   def body(row):
-    mod = lambda k: r["table"][k, :].astype(jnp.float32) + r["e0"][row, k, :].astype(
-        jnp.float32)
+    mod = lambda k: persistent.modulation(r, row, k)
     h = layers.layer_norm(r["x"][row, :], eps) * (1.0 + mod(1)) + mod(0)
     r["h1"][row, :] = h.astype(r["h1"].dtype)
   persistent.rows(r["x"].shape[0], programs, body)
@@ -126,7 +125,7 @@ def _phases(plan: Plan, eps: float, qk_eps: tuple[float, float]) -> list[persist
   P, p = persistent.Phase, plan.programs
   return [
       P(lambda r: _adaln(r, eps, p)),
-      P(lambda r: _qkv(r, plan), lambda r: persistent.slabs(r["qkv"], plan.qkv, p),
+      P(lambda r: _qkv(r, plan), lambda r: persistent.first_slab(r["qkv"], plan.qkv, p),
         name="qkv_slabs"),
       P(lambda r: _norms(r, qk_eps, p)),
   ]

@@ -87,7 +87,7 @@ def supports(x_MD, w: Weights, plan: Plan) -> str | None:
 def _x1(r, eps: float, programs: int):
   """2: x1 = x + gate * o-projection, h3 = norm3(x1)."""
   def body(row):
-    gate = r["table"][2, :].astype(jnp.float32) + r["e0"][row, 2, :].astype(jnp.float32)
+    gate = persistent.modulation(r, row, 2)
     x1 = r["x"][row, :] + persistent.projection(r["p_o"], r["o_bias"], row,
                                                  r["h3"].dtype) * gate
     h = layers.layer_norm(x1, eps) * r["norm3_scale"][...].astype(jnp.float32) + r[
@@ -112,11 +112,11 @@ def _phases(plan: Plan, eps: float, q_eps: float, merge: bool) -> list[persisten
   return first + [
       P(lambda r: persistent.gemm_partials(r["o"], r["w_o"], r["p_o"], plan.o, p,
                                            r.get("o_slabs")),
-        lambda r: persistent.slabs(r["w_o"], plan.o, p), name="o_slabs"),
+        lambda r: persistent.first_slab(r["w_o"], plan.o, p), name="o_slabs"),
       P(lambda r: _x1(r, eps, p)),
       P(lambda r: persistent.gemm_partials(r["h3"], r["w_q"], r["p_q"], plan.q, p,
                                            r.get("q_slabs")),
-        lambda r: persistent.slabs(r["w_q"], plan.q, p), name="q_slabs"),
+        lambda r: persistent.first_slab(r["w_q"], plan.q, p), name="q_slabs"),
       P(lambda r: _q(r, q_eps, p)),
   ]
 

@@ -93,17 +93,13 @@ def supports(x_MD, w: Weights, plan: Plan) -> str | None:
   return None
 
 
-def _mod(r, row, k):
-  """Row `k` of the modulation for token `row`: the table's plus the time projection's."""
-  return r["table"][k, :].astype(jnp.float32) + r["e0"][row, k, :].astype(jnp.float32)
-
-
 def _norm(r, plan: Plan, eps: float):
   """2: x2 = x + cross o, h2 = adaLN 2 of it."""
   def body(row):
     x2 = r["x"][row, :] + persistent.projection(r["p1"], r["cross_o_bias"], row,
                                                  r["h2"].dtype)
-    h = layers.layer_norm(x2, eps) * (1.0 + _mod(r, row, 4)) + _mod(r, row, 3)
+    mod = lambda k: persistent.modulation(r, row, k)
+    h = layers.layer_norm(x2, eps) * (1.0 + mod(4)) + mod(3)
     r["x2"][row, :] = x2
     r["h2"][row, :] = h.astype(r["h2"].dtype)
   persistent.rows(r["x"].shape[0], plan.programs, body)
@@ -124,7 +120,7 @@ def _out(r, plan: Plan):
   """5: out = x2 + gate * FFN out."""
   def body(row):
     proj = persistent.projection(r["p4"], r["down_bias"], row, r["h2"].dtype)
-    r["out"][row, :] = r["x2"][row, :] + proj * _mod(r, row, 5)
+    r["out"][row, :] = r["x2"][row, :] + proj * persistent.modulation(r, row, 5)
   persistent.rows(r["x"].shape[0], plan.programs, body)
 
 
@@ -135,13 +131,13 @@ def _phases(plan: Plan, eps: float, merge: bool) -> list[persistent.Phase]:
   return first + [
       P(lambda r: persistent.gemm_partials(r["c"], r["cross_o"], r["p1"], plan.cross_o, p,
                                            r.get("cross_o_slabs")),
-        lambda r: persistent.slabs(r["cross_o"], plan.cross_o, p), name="cross_o_slabs"),
+        lambda r: persistent.first_slab(r["cross_o"], plan.cross_o, p), name="cross_o_slabs"),
       P(lambda r: _norm(r, plan, eps)),
-      P(lambda r: _up(r, plan), lambda r: persistent.slabs(r["up"], plan.up, p),
+      P(lambda r: _up(r, plan), lambda r: persistent.first_slab(r["up"], plan.up, p),
         name="up_slabs"),
       P(lambda r: persistent.gemm_partials(r["f"], r["down"], r["p4"], plan.down, p,
                                            r.get("down_slabs")),
-        lambda r: persistent.slabs(r["down"], plan.down, p), up_at, name="down_slabs"),
+        lambda r: persistent.first_slab(r["down"], plan.down, p), up_at, name="down_slabs"),
       P(lambda r: _out(r, plan)),
   ]
 

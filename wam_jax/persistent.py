@@ -15,7 +15,7 @@ of barriers): how the CPU tests run it interpreted (a spin barrier deadlocks seq
 interpretation), and the GPU's control for what the barriers buy.
 
 The building blocks here: `Tiling` (a GEMM phase cut into column tiles x K-splits, dealt
-round-robin), `gemm_partials` / `product` / `slabs` (a program's items of such a phase),
+round-robin), `gemm_partials` / `product` / `first_slab` (a program's items of such a phase),
 `rows` (a phase a row at a time), `merge` (split attention's partials merged), `barrier`,
 `release` and `call` (the pallas_call(s) of a list of `Phase`s). Inference only. Letters:
 M rows (batch x tokens), S K-splits, N output width.
@@ -92,12 +92,12 @@ def slab(w_ref, t: Tiling, item) -> list[jax.Array]:
                 pl.ds(col * t.block_n, t.block_n)] for c in range(t.part // t.block_k)]
 
 
-def slabs(w_ref, t: Tiling, programs: int):
-  """A `Phase.prefetch` of this program's first slab of `t` (more would not fit in
-  registers; the later rounds' loads stay in the phase). A program without an item loads
-  the last one's, never used: no load past the weights."""
+def first_slab(w_ref, t: Tiling, programs: int) -> list[jax.Array]:
+  """A `Phase.prefetch`: this program's first slab of `t` (more would not fit in registers;
+  the later rounds' loads stay in the phase). A program without an item loads the last
+  one's, never used: no load past the weights."""
   item, _ = items(t.items, programs)[0]
-  return [slab(w_ref, t, jnp.minimum(item, t.items - 1))]
+  return slab(w_ref, t, jnp.minimum(item, t.items - 1))
 
 
 def product(a_ref, chunks, t: Tiling, item) -> jax.Array:
@@ -113,11 +113,12 @@ def product(a_ref, chunks, t: Tiling, item) -> jax.Array:
 
 
 def gemm(a_ref, w_ref, t: Tiling, programs: int, epilogue, prefetched=None):
-  """A GEMM phase: `epilogue(item, col, split, acc [M, block_n] fp32)` for each item."""
+  """A GEMM phase: `epilogue(item, col, split, acc [M, block_n] fp32)` for each item, the
+  first from its `first_slab` where `prefetched`."""
   for r, (item, present) in enumerate(items(t.items, programs)):
     @pl.when(present)
     def _():
-      chunks = prefetched[r] if prefetched and r < len(prefetched) else slab(w_ref, t, item)
+      chunks = prefetched if r == 0 and prefetched is not None else slab(w_ref, t, item)
       epilogue(item, item % t.tiles, item // t.tiles, product(a_ref, chunks, t, item))
 
 
@@ -126,6 +127,12 @@ def gemm_partials(a_ref, w_ref, p_ref, t: Tiling, programs: int, prefetched=None
   def store(item, col, split, acc):
     p_ref[split, :, pl.ds(col * t.block_n, t.block_n)] = acc
   gemm(a_ref, w_ref, t, programs, store, prefetched)
+
+
+def modulation(r, row, k) -> jax.Array:
+  """Row `k` of the adaLN modulation for token `row`, fp32: the layer's table (`r["table"]`
+  [6, D]) plus the time projection's (`r["e0"]` [M, 6, D])."""
+  return r["table"][k, :].astype(jnp.float32) + r["e0"][row, k, :].astype(jnp.float32)
 
 
 def round_bias(y, bias, dtype) -> jax.Array:
