@@ -9,7 +9,7 @@ layers run in a `fori_loop` whose trip count is a runtime argument, and `(t(R2) 
 under jit: XLA's six kernels, as in the loop; the cross-attention output stands in as the
 stream itself, read in place, so no GEMM is loop-invariant), "fused" (the persistent kernel), "phases"
 (the same phases as five kernels: what the barriers buy over launches), each optionally
-":programs=P,warps=W,bn=N,bk=K"; and "barrier:n=N" (a kernel of N grid barriers and no
+":programs=P,warps=W,bn=N,bk=K,stages=S"; and "barrier:n=N" (a kernel of N grid barriers and no
 work: us a barrier, from the slope over N). Rows carry us a layer, the weights' TB/s, the
 barrier timeouts (must be 0) and the max deviation from "xla" after one pass.
 """
@@ -53,7 +53,8 @@ def parse(variant: str) -> tuple[str, dict]:
   if impl not in ("xla", "fused", "phases", "barrier"):
     raise ValueError(f"variant {variant!r}: unknown implementation {impl!r}")
   opts = {k: int(v) for k, v in (kv.split("=") for kv in rest.split(",") if kv)}
-  allowed = {"n", "programs"} if impl == "barrier" else {"programs", "warps", "bn", "bk"}
+  allowed = ({"n", "programs"} if impl == "barrier"
+             else {"programs", "warps", "bn", "bk", "stages"})
   if set(opts) - allowed or (opts and impl == "xla"):
     raise ValueError(f"variant {variant!r}: options {sorted(opts)} not understood")
   return impl, opts
@@ -95,7 +96,7 @@ def layer_fn(a: Args, impl: str, opts: dict):
     return lambda x, c, w, e0: (action_tail.reference(x, c, w, e0, 1e-6), jnp.int32(0))
   plan = action_tail.plan_for(a.width, a.ffn, programs=opts.get("programs", 128),
                               block_n=opts.get("bn", 32), block_k=opts.get("bk", 128),
-                              num_warps=opts.get("warps", 4))
+                              num_warps=opts.get("warps", 4), stages=opts.get("stages", 1))
 
   def run(x, c, w, e0):
     return action_tail.tail(x, c, w, e0, 1e-6, plan, fused=impl == "fused",

@@ -71,7 +71,7 @@ def pct(xs, q):
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
                 "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits", "max_block",
                 "merge", "own", "fused", "gelu", "norm", "gemm", "gblocks", "rsplits", "tail",
-                "middle", "head", "xla_*")
+                "middle", "head", "ktiling", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -127,6 +127,8 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["action_middle_kernel"] = bool(int(value))
     elif key == "head":  # 1 (with tail=1): the layer's head too (`action_head`)
       overrides["action_head_kernel"] = bool(int(value))
+    elif key == "ktiling":  # the persistent kernels' GEMM phases: "block_n,block_k,stages"
+      overrides["action_kernel_tiling"] = tuple(int(v) for v in value.split(","))
     elif key == "rsplits":  # their split-K GEMMs' splits: "o,cross,ffn"
       overrides["action_residual_splits"] = tuple(int(v) for v in value.split(","))
     else:

@@ -49,13 +49,14 @@ def test_reference_is_dit_block_qkv_before_rotation():
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("programs", [8, 5])
-def test_phases_equal_the_reference_fp32(programs):
-  """18 column tiles over 8 programs (2-3 each, the first prefetched) or 5 (4 each: rows
-  and tiles dealt unevenly); the norm phase over three 32-wide chunks a plane."""
+@pytest.mark.parametrize("programs,stages", [(8, 1), (5, 1), (5, 3)])
+def test_phases_equal_the_reference_fp32(programs, stages):
+  """18 column tiles over 8 programs (2-3 each, the first prefetched unless pipelined) or 5
+  (4 each: rows and tiles dealt unevenly); the norm phase over three 32-wide chunks a
+  plane."""
   w = _weights(jnp.float32)
   x, e0 = _activations()
-  plan = action_head.plan_for(D, I, programs=programs, block_n=16, block_k=16)
+  plan = action_head.plan_for(D, I, programs=programs, block_n=16, block_k=16, stages=stages)
   assert plan.qkv.tiles == 18 and plan.qkv.splits == 1
   want = action_head.reference(x, w, e0, 1e-6, EPS, jnp.float32)
   y, timeouts = action_head.head(x, w, e0, 1e-6, EPS, plan, dtype=jnp.float32, fused=False,
@@ -79,7 +80,7 @@ def test_phases_bf16_within_rounding():
 
 def test_plan_and_refusals():
   plan = action_head.plan_for(1024, 3072)
-  assert (plan.qkv.tiles, plan.qkv.splits, plan.qkv.items) == (288, 1, 288)
+  assert (plan.qkv.tiles, plan.qkv.splits, plan.qkv.items) == (144, 1, 144)
   w = _weights(jnp.float32)
   x, e0 = _activations()
   small = action_head.plan_for(D, I, programs=8, block_n=16, block_k=16)
@@ -113,3 +114,7 @@ def test_head_kernel_config_is_checked():
   with pytest.raises(ValueError, match="action_head_kernel runs"):
     configs.get("tiny", action_head_kernel=True, action_tail_kernel=True,
                 action_attention_impl="pallas", action_gemm_kernel=("qkv",))
+  with pytest.raises(ValueError, match="action_kernel_tiling"):
+    configs.get("tiny", action_kernel_tiling=(48, 128, 4))
+  with pytest.raises(ValueError, match="action_kernel_tiling"):
+    configs.get("tiny", action_kernel_tiling=(64, 128, 0))

@@ -45,9 +45,11 @@ def test_reference_is_dit_block_attend_context():
   np.testing.assert_allclose(got_q, want_q.reshape(M, D), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("programs,split_o", [(8, False), (4, True)])
-def test_phases_equal_the_reference_fp32(programs, split_o):
-  """One item a program a phase, or two; o given merged or as split partials."""
+@pytest.mark.parametrize("programs,split_o,stages", [(8, False, 1), (4, True, 1),
+                                                     (4, True, 3)])
+def test_phases_equal_the_reference_fp32(programs, split_o, stages):
+  """One item a program a phase, or two; o given merged or as split partials; slabs whole
+  or pipelined K loops."""
   w = _weights(jnp.float32)
   x, o, e0 = _activations()
   if split_o:  # a split attention's partials: 8 heads of 16, 2 splits
@@ -56,7 +58,8 @@ def test_phases_equal_the_reference_fp32(programs, split_o):
     kv = [jax.random.normal(k[i], (1, 64, 8, 16)) for i in (1, 2)]
     o = decode_attention.attend(q, *kv, k_splits=2, max_block=16, partials=True,
                                 interpret=True)
-  plan = action_middle.plan_for(D, I, programs=programs, block_n=16, block_k=16)
+  plan = action_middle.plan_for(D, I, programs=programs, block_n=16, block_k=16,
+                                stages=stages)
   want = action_middle.reference(x, o, w, e0, 1e-6, 1e-5, jnp.float32)
   x1, q, timeouts = action_middle.middle(x, o, w, e0, 1e-6, 1e-5, plan, dtype=jnp.float32,
                                          fused=False, interpret=True)
@@ -78,7 +81,7 @@ def test_phases_bf16_within_rounding():
 
 def test_plan_and_refusals():
   plan = action_middle.plan_for(1024, 3072)
-  assert (plan.o.tiles, plan.o.splits, plan.q.tiles, plan.q.splits) == (32, 4, 32, 4)
+  assert (plan.o.tiles, plan.o.splits, plan.q.tiles, plan.q.splits) == (16, 8, 16, 8)
   w = _weights(jnp.float32)
   x, o, e0 = _activations()
   assert "24 rows" in action_middle.supports(jnp.zeros((24, D)), w, plan)

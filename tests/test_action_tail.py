@@ -50,11 +50,12 @@ def test_reference_is_dit_block_finish():
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("programs", [8, 4])  # one item a program a phase; two (rounds)
-def test_phases_equal_the_reference_fp32(programs):
+# One item a program a phase, or two (rounds); slabs whole (stages 1) or K loops (3).
+@pytest.mark.parametrize("programs,stages", [(8, 1), (4, 1), (8, 3), (4, 3)])
+def test_phases_equal_the_reference_fp32(programs, stages):
   w = _weights(jnp.float32)
   x, c, e0 = _activations()
-  plan = action_tail.plan_for(D, F, programs=programs, block_n=16, block_k=16)
+  plan = action_tail.plan_for(D, F, programs=programs, block_n=16, block_k=16, stages=stages)
   assert plan.up.items == 8 and plan.cross_o.splits * plan.cross_o.tiles >= programs
   want = action_tail.reference(x, c, w, e0, 1e-6, jnp.float32)
   got, timeouts = action_tail.tail(x, c, w, e0, 1e-6, plan, dtype=jnp.float32, fused=False,
@@ -79,10 +80,21 @@ def test_phases_bf16_within_rounding():
 
 def test_plan_deals_one_item_a_program_at_wam_5b_widths():
   plan = action_tail.plan_for(1024, 4096)
-  assert (plan.cross_o.tiles, plan.cross_o.splits) == (32, 4)
-  assert (plan.up.tiles, plan.up.splits) == (128, 1)
-  assert (plan.down.tiles, plan.down.splits) == (32, 4)
+  assert (plan.cross_o.tiles, plan.cross_o.splits) == (16, 8)
+  assert (plan.up.tiles, plan.up.splits, plan.up.block_n) == (128, 1, 32)  # GELU: unsplit
+  assert (plan.down.tiles, plan.down.splits) == (16, 8)
   assert {t.items for t in (plan.cross_o, plan.up, plan.down)} == {plan.programs}
+  assert {t.stages for t in (plan.cross_o, plan.up, plan.down)} == {persistent.TILING[2]}
+  assert configs.ModelConfig().action_kernel_tiling == persistent.TILING
+
+
+def test_an_epilogue_gemm_refuses_partial_sums():
+  """A split tiling handed to a GEMM phase whose epilogue needs whole sums (the FFN's
+  GELU) is refused at trace time, not run into wrong numbers."""
+  split = persistent.tiling(128, 64, programs=16, block_n=16, block_k=16)
+  assert split.splits == 2
+  with pytest.raises(ValueError, match="split=False"):
+    persistent.gemm(None, None, split, 16, lambda *a: None)
 
 
 def test_refusals_name_the_problem():

@@ -6,8 +6,8 @@ fused q|k|v projection and the q and k RMSNorms, in three phases:
 
 XLA runs these as three kernels (the adaLN, the GEMM with its bias, the joint q/k norm:
 deviceless H100 compile of `wam-5b-serve`), the GEMM's weights (18.9 MB for wam-5b) loaded
-only once the adaLN's kernel has ended. Here each program issues its first slab's loads at
-entry, under the adaLN phase and its barrier. The output is the q|k|v GEMM's own layout [M,
+only once the adaLN's kernel has ended. Here, unpipelined (`Tiling.stages` 1), each
+program issues its first slab's loads at entry, under the adaLN phase and its barrier. The output is the q|k|v GEMM's own layout [M,
 3 I], q and k normed, unrotated: the Pallas decode kernel reads its planes where they lie and
 rotates them on chip. Rounding follows `Attention.query_key_value`: the adaLN output and the
 projection (before its bias) rounded to bf16, each norm in fp32 from the bf16 projection.
@@ -34,12 +34,14 @@ class Plan:
   num_warps: int = 4
 
 
-def plan_for(d: int, inner: int, programs: int = 128, block_n: int = 32, block_k: int = 128,
-             num_warps: int = 4) -> Plan:
-  """wam-5b's 1024 -> 9216 at 128 programs: 288 tiles of 32 columns, unsplit (2-3 a
-  program; a K-split would add fp32 partials of the whole width to the norm phase)."""
-  return Plan(programs, persistent.tiling(3 * inner, d, programs, block_n, block_k),
-              num_warps)
+def plan_for(d: int, inner: int, programs: int = 128,
+             block_n: int = persistent.TILING[0], block_k: int = persistent.TILING[1],
+             num_warps: int = 4, stages: int = persistent.TILING[2]) -> Plan:
+  """wam-5b's 1024 -> 9216 at 128 programs: 144 tiles of 64 columns (288 of 32), unsplit
+  (1-2 a program; a K-split would add fp32 partials of the whole width to the norm
+  phase)."""
+  return Plan(programs, persistent.tiling(3 * inner, d, programs, block_n, block_k, stages,
+                                          split=False), num_warps)
 
 
 @jax.tree_util.register_dataclass
@@ -149,6 +151,7 @@ def head(x_MD, w: Weights, e0_M6D, eps: float, qk_eps: tuple[float, float],
   outputs = dict(h1=s((m, d), dtype), y=s((m, 3 * inner), dtype))
   outs, timeouts = persistent.call(_phases(plan, eps, qk_eps), inputs, outputs,
                                    programs=plan.programs, num_warps=plan.num_warps,
+                                   num_stages=plan.qkv.stages,
                                    name="action_head", fused=fused, interpret=interpret)
   return outs["y"], timeouts
 

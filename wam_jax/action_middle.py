@@ -8,7 +8,7 @@ self-attention's key splits to the cross-attention's query, in five phases:
 
 XLA runs these as seven kernels (the merge's two, o GEMM, residual, norm3, cross q GEMM, q
 norm: 18 us on an H200, session 32's trace, for 8.4 MB of weights). Each program loads its
-W_o and W_q slabs at entry. Rounding follows `blocks.DiTBlock.attend_context`: each
+W_o and W_q slabs at entry (unpipelined: `Tiling.stages` 1). Rounding follows `blocks.DiTBlock.attend_context`: each
 projection rounded to bf16 before its bias (also bf16). Letters: M rows (batch x tokens),
 D width, I the self-attention's width (heads x head dim).
 """
@@ -35,10 +35,12 @@ class Plan:
   num_warps: int = 4
 
 
-def plan_for(d: int, inner: int, programs: int = 128, block_n: int = 32, block_k: int = 128,
-             num_warps: int = 4) -> Plan:
-  """wam-5b's 3072 -> 1024 and 1024 -> 1024 at 128 programs: 32 tiles x 4 splits each."""
-  tiling = lambda n, k: persistent.tiling(n, k, programs, block_n, block_k)
+def plan_for(d: int, inner: int, programs: int = 128,
+             block_n: int = persistent.TILING[0], block_k: int = persistent.TILING[1],
+             num_warps: int = 4, stages: int = persistent.TILING[2]) -> Plan:
+  """wam-5b's 3072 -> 1024 and 1024 -> 1024 at 128 programs: 16 tiles x 8 splits each
+  (64 columns; 32 x 4 at 32)."""
+  tiling = lambda n, k: persistent.tiling(n, k, programs, block_n, block_k, stages)
   return Plan(programs, tiling(d, inner), tiling(d, d), num_warps)
 
 
@@ -143,6 +145,7 @@ def middle(x_MD, o, w: Weights, e0_M6D, eps: float, q_eps: float, plan: Plan | N
                  q=s((m, d), dtype))
   outs, timeouts = persistent.call(_phases(plan, eps, q_eps, merge), inputs, outputs,
                                    programs=plan.programs, num_warps=plan.num_warps,
+                                   num_stages=persistent.num_stages(plan.o, plan.q),
                                    name="action_middle", fused=fused, interpret=interpret)
   return outs["x1"], outs["q"], timeouts
 

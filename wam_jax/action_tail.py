@@ -8,11 +8,11 @@ residual, in six phases:
                         5. out = x2 + gate * (sum P4 + b_2)
 
 XLA runs these as nine kernels (two for the merge, a transpose, six for the rest: 22 us on
-an H200, session 32's trace, for 18.9 MB of weights). Each program loads its cross o and
-W_1 slabs at entry and its W_2 slab once the up phase has used W_1's, so the barriers and
-row phases run under the weights' streaming. Rounding follows `blocks.DiTBlock.finish`:
-each projection rounded to bf16 before its bias (also bf16). Letters: M rows (batch x
-tokens), D width, F FFN width.
+an H200, session 32's trace, for 18.9 MB of weights). Unpipelined (`Tiling.stages` 1),
+each program loads its cross o and W_1 slabs at entry and its W_2 slab once the up phase
+has used W_1's, so the barriers and row phases run under the weights' streaming. Rounding
+follows `blocks.DiTBlock.finish`: each projection rounded to bf16 before its bias (also
+bf16). Letters: M rows (batch x tokens), D width, F FFN width.
 """
 
 from __future__ import annotations
@@ -41,12 +41,15 @@ class Plan:
   num_warps: int = 4
 
 
-def plan_for(d: int, f: int, programs: int = 128, block_n: int = 32, block_k: int = 128,
-             num_warps: int = 4) -> Plan:
+def plan_for(d: int, f: int, programs: int = 128,
+             block_n: int = persistent.TILING[0], block_k: int = persistent.TILING[1],
+             num_warps: int = 4, stages: int = persistent.TILING[2]) -> Plan:
   """Splits that give each GEMM phase one item a program where the widths allow (wam-5b's
-  1024 / 4096 at 128 programs: 32 tiles x 4 splits, 128 x 1, 32 x 4)."""
-  tiling = lambda n, k: persistent.tiling(n, k, programs, block_n, block_k)
-  return Plan(programs, tiling(d, d), tiling(f, d), tiling(d, f), num_warps)
+  1024 / 4096 at 128 programs, 64 columns: 16 tiles x 8 splits, 128 x 1 (up is unsplit,
+  its GELU needs whole sums: 32 columns), 16 x 8)."""
+  tiling = functools.partial(persistent.tiling, programs=programs, block_n=block_n,
+                             block_k=block_k, stages=stages)
+  return Plan(programs, tiling(d, d), tiling(f, d, split=False), tiling(d, f), num_warps)
 
 
 @jax.tree_util.register_dataclass
@@ -164,6 +167,8 @@ def tail(x_MD, c, w: Weights, e0_M6D, eps: float, plan: Plan | None = None, *,
                  p4=s((plan.down.splits, m, d), jnp.float32), out=s((m, d), jnp.float32))
   outs, timeouts = persistent.call(_phases(plan, eps, merge), inputs, outputs,
                                    programs=plan.programs, num_warps=plan.num_warps,
+                                   num_stages=persistent.num_stages(
+                                       plan.cross_o, plan.up, plan.down),
                                    name="action_tail", fused=fused, interpret=interpret)
   return outs["out"], timeouts
 

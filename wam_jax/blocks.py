@@ -268,7 +268,7 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
   attn = block.self_attn
   head = cfg.action_head_kernel and attn.qkv is not None  # fused q|k|v: the serving layout
   if head:  # q|k|v straight from the stream, its q and k planes normed
-    plan = action_head.plan_for(d, attn.qkv.sizes[0], programs=cfg.action_tail_programs)
+    plan = action_head.plan_for(d, attn.qkv.sizes[0], **kernel_plan(cfg))
     h = action_head.apply(x_a.reshape(b * l, d), block.head_weights(), e0, block.eps,
                           tuple(float(e[0]) for e in attn.norm_qk.eps), plan,
                           cfg.dtype).reshape(b, l, -1)
@@ -284,8 +284,7 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
   # The Pallas attentions' key splits come unmerged: the kernels after them merge them.
   cross = dict(cfg.decode_kernel(1), partials=True)
   if cfg.action_middle_kernel:
-    plan = action_middle.plan_for(d, block.self_attn.o.kernel.shape[0],
-                                  programs=cfg.action_tail_programs)
+    plan = action_middle.plan_for(d, block.self_attn.o.kernel.shape[0], **kernel_plan(cfg))
     o = o if isinstance(o, decode_attention.Partials) else o.reshape(b * l, -1)
     x, q = action_middle.apply(x_a.reshape(b * l, d), o, block.middle_weights(), e0,
                                block.norm3.eps, block.cross_attn.norm_q.eps, plan, cfg.dtype)
@@ -295,10 +294,17 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
     x, c = block.attend_context(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
                                 cross, gemms)
     x = x.reshape(b * l, d)
-  plan = action_tail.plan_for(d, cfg.action_ffn_dim, programs=cfg.action_tail_programs)
+  plan = action_tail.plan_for(d, cfg.action_ffn_dim, **kernel_plan(cfg))
   c = c if isinstance(c, decode_attention.Partials) else c.reshape(b * l, d)
   x = action_tail.apply(x, c, block.tail_weights(), e0, block.eps, plan, cfg.dtype)
   return axes.constrain(x.reshape(b, l, d), ACT), slots_kv
+
+
+def kernel_plan(cfg: ModelConfig) -> dict:
+  """The persistent kernels' `plan_for` options from the config."""
+  block_n, block_k, stages = cfg.action_kernel_tiling
+  return dict(programs=cfg.action_tail_programs, block_n=block_n, block_k=block_k,
+              stages=stages)
 
 
 def action_gemms(cfg: ModelConfig) -> dict[str, layers.Gemm]:

@@ -10,12 +10,18 @@ before, so a grid barrier (an atomic counter, spun on) separates them, and the w
 which depend on nothing, are loaded ahead: a phase's `prefetch` runs while earlier phases
 and barriers do, its loads in flight.
 
+Measured (session 37): a barrier costs ~0.04 us (H200, 128 programs), so phases are cheap;
+what limits a GEMM phase is the bytes each SM keeps in flight. A program's first slab held
+whole in registers (`Tiling.stages` 1) streamed the tail's weights at 0.55 TB/s; a K loop
+pipelined by Triton through shared memory (stages 4, 64 x 128 tiles: `TILING`) at 0.88,
+against XLA's 0.93 for the same layer in nine kernels (H100).
+
 `fused=False` runs each phase as a pallas_call of its own (the same code, launches instead
 of barriers): how the CPU tests run it interpreted (a spin barrier deadlocks sequential
 interpretation), and the GPU's control for what the barriers buy.
 
 The building blocks here: `Tiling` (a GEMM phase cut into column tiles x K-splits, dealt
-round-robin), `gemm_partials` / `product` / `first_slab` (a program's items of such a phase),
+round-robin), `gemm` / `gemm_partials` / `first_slab` (a program's items of such a phase),
 `rows` (a phase a row at a time), `merge` (split attention's partials merged), `barrier`,
 `release` and `call` (the pallas_call(s) of a list of `Phase`s). Inference only. Letters:
 M rows (batch x tokens), S K-splits, N output width.
@@ -35,18 +41,24 @@ from jax.experimental.pallas import triton as plgpu
 from wam_jax import decode_attention
 
 SPIN_LIMIT = 1 << 16  # polls of a barrier (~1 us each) before a program gives up, counted
+# (block_n, block_k, stages) of the GEMM phases: the fastest tail measured (session 37, H100:
+# 21.5 us a layer against 26.9 at 32 x 64 x 4 and ~34 unpipelined on an H200).
+TILING = (64, 128, 4)
 
 
 @dataclasses.dataclass(frozen=True)
 class Tiling:
   """How a GEMM phase is cut: `block_n` output columns by `splits` slices of the input
-  width make its items, dealt round-robin to the programs."""
+  width make its items, dealt round-robin to the programs. `stages` > 1: an item's input
+  slice is a loop over `block_k` chunks, software-pipelined by Triton (`stages` loads in
+  flight, through shared memory) instead of loaded whole into registers (`first_slab`)."""
 
   n: int
   k: int
   block_n: int
   block_k: int
   splits: int = 1
+  stages: int = 1
 
   @property
   def tiles(self) -> int:
@@ -70,13 +82,22 @@ class Tiling:
     return None
 
 
-def tiling(n: int, k: int, programs: int, block_n: int = 32, block_k: int = 128) -> Tiling:
-  """K-splits (powers of two) until the items reach `programs` where the widths allow."""
+def tiling(n: int, k: int, programs: int, block_n: int = 32, block_k: int = 128,
+           stages: int = 1, split: bool = True) -> Tiling:
+  """K-splits (powers of two) until the items reach `programs` where the widths allow; or,
+  `split=False` (an epilogue that needs whole sums), narrower tiles instead, down to 16."""
   bn, bk = min(block_n, n), min(block_k, k)
   splits = 1
-  while n // bn * splits * 2 <= programs and k % (2 * splits * bk) == 0:
+  while split and n // bn * splits * 2 <= programs and k % (2 * splits * bk) == 0:
     splits *= 2
-  return Tiling(n, k, bn, bk, splits)
+  while not split and n // bn < programs and bn > 16 and n % (bn // 2) == 0:
+    bn //= 2
+  return Tiling(n, k, bn, bk, splits, stages)
+
+
+def num_stages(*tilings: Tiling) -> int:
+  """The kernel's Triton `num_stages`: one setting for all its loops."""
+  return max(t.stages for t in tilings)
 
 
 def items(count: int, programs: int) -> list[tuple[jax.Array, jax.Array]]:
@@ -92,10 +113,12 @@ def slab(w_ref, t: Tiling, item) -> list[jax.Array]:
                 pl.ds(col * t.block_n, t.block_n)] for c in range(t.part // t.block_k)]
 
 
-def first_slab(w_ref, t: Tiling, programs: int) -> list[jax.Array]:
+def first_slab(w_ref, t: Tiling, programs: int) -> list[jax.Array] | None:
   """A `Phase.prefetch`: this program's first slab of `t` (more would not fit in registers;
   the later rounds' loads stay in the phase). A program without an item loads the last
-  one's, never used: no load past the weights."""
+  one's, never used: no load past the weights. None where `t` is pipelined."""
+  if t.stages > 1:
+    return None
   item, _ = items(t.items, programs)[0]
   return slab(w_ref, t, jnp.minimum(item, t.items - 1))
 
@@ -112,21 +135,43 @@ def product(a_ref, chunks, t: Tiling, item) -> jax.Array:
   return acc
 
 
-def gemm(a_ref, w_ref, t: Tiling, programs: int, epilogue, prefetched=None):
+def pipelined_product(a_ref, w_ref, t: Tiling, item) -> jax.Array:
+  """`product` as a loop over the chunks, its loads left to Triton's pipeliner."""
+  col, split = item % t.tiles, item // t.tiles
+
+  def step(c, acc_MN):
+    k = pl.multiple_of(split * t.part + c * t.block_k, t.block_k)
+    w = w_ref[pl.ds(k, t.block_k), pl.ds(pl.multiple_of(col * t.block_n, t.block_n),
+                                         t.block_n)]
+    a = a_ref[:, pl.ds(k, t.block_k)].astype(w.dtype)
+    return acc_MN + jnp.dot(a, w, preferred_element_type=jnp.float32)
+  zeros = jnp.zeros((a_ref.shape[0], t.block_n), jnp.float32)
+  return jax.lax.fori_loop(0, t.part // t.block_k, step, zeros)
+
+
+def gemm(a_ref, w_ref, t: Tiling, programs: int, epilogue, prefetched=None,
+         partial: bool = False):
   """A GEMM phase: `epilogue(item, col, split, acc [M, block_n] fp32)` for each item, the
-  first from its `first_slab` where `prefetched`."""
+  first from its `first_slab` where `prefetched`. `acc` is a whole sum unless `partial`."""
+  if t.splits > 1 and not partial:
+    raise ValueError(f"a GEMM phase of {t.k} -> {t.n} split {t.splits} ways hands its "
+                     "epilogue partial sums: build its tiling with split=False")
   for r, (item, present) in enumerate(items(t.items, programs)):
     @pl.when(present)
     def _():
-      chunks = prefetched if r == 0 and prefetched is not None else slab(w_ref, t, item)
-      epilogue(item, item % t.tiles, item // t.tiles, product(a_ref, chunks, t, item))
+      if t.stages > 1:
+        acc = pipelined_product(a_ref, w_ref, t, item)
+      else:
+        chunks = prefetched if r == 0 and prefetched is not None else slab(w_ref, t, item)
+        acc = product(a_ref, chunks, t, item)
+      epilogue(item, item % t.tiles, item // t.tiles, acc)
 
 
 def gemm_partials(a_ref, w_ref, p_ref, t: Tiling, programs: int, prefetched=None):
   """A split-K GEMM phase: each item's fp32 product into its split's plane of p [S, M, N]."""
   def store(item, col, split, acc):
     p_ref[split, :, pl.ds(col * t.block_n, t.block_n)] = acc
-  gemm(a_ref, w_ref, t, programs, store, prefetched)
+  gemm(a_ref, w_ref, t, programs, store, prefetched, partial=True)
 
 
 def modulation(r, row, k) -> jax.Array:
@@ -268,12 +313,12 @@ def _phase_kernel(*refs, phase, inputs, outputs):
 
 def call(phases: list[Phase], inputs: Mapping[str, jax.Array],
          outputs: Mapping[str, jax.ShapeDtypeStruct], *, programs: int, num_warps: int,
-         name: str, fused: bool = True, interpret: bool = False):
+         name: str, num_stages: int = 1, fused: bool = True, interpret: bool = False):
   """Run `phases` over `inputs`, writing `outputs` (scratch among them): (outputs by name,
   barrier timeouts summed over the programs: 0; always 0 unfused)."""
   in_names, out_names = tuple(inputs), tuple(outputs)
   shapes = list(outputs.values())
-  params = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
+  params = plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages)
   if fused:
     if interpret:
       raise ValueError(f"{name}: the fused kernel's spin barriers cannot run interpreted "
