@@ -128,7 +128,8 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
     elif key == "head":  # 1 (with tail=1): the layer's head too (`action_head`)
       overrides["action_head_kernel"] = bool(int(value))
     elif key == "ktiling":  # the persistent kernels' GEMM phases: "block_n,block_k,stages"
-      overrides["action_kernel_tiling"] = tuple(int(v) for v in value.split(","))
+      tiling = tuple(int(v) for v in value.split(","))  # [,ahead] (0 if not given)
+      overrides["action_kernel_tiling"] = tiling + (0,) * (len(tiling) == 3)
     elif key == "rsplits":  # their split-K GEMMs' splits: "o,cross,ffn"
       overrides["action_residual_splits"] = tuple(int(v) for v in value.split(","))
     else:

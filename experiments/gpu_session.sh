@@ -45,9 +45,11 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # Session 33: `P pack=layers` (806 buffers) 31.5 against 30.7 on an H100, compile 19.5 s
 # against 34.8; `P gemm=all` (the loop GEMMs in Pallas) 32.4 against 28.9 on an H200.
 # Sessions 34 and 36 built the action layer's tail, middle and head as persistent Pallas
-# kernels (deviceless: 5 kernels a layer instead of 17, still unmeasured): so by default
-# `P tail=1 middle=1 head=1`, `P tail=1 middle=1` and `P`, traced (`trace_plan.launch`
-# splits the host time before the first kernel). `bench_dispatch` (DISPATCH=1, on by
+# kernels (deviceless: 5 kernels a layer instead of 17). Session 37 timed them: pipelined
+# GEMM phases (`ktiling`, default 64,128,4) brought `plan` from +6.7 ms over `P` to +3.0
+# (all three) and +2.2 (tail and middle) on an H100: so by default `P tail=1 middle=1
+# head=1`, `P tail=1 middle=1` and `P`, traced (`trace_plan.launch` splits the host time
+# before the first kernel). `bench_dispatch` (DISPATCH=1, on by
 # default) times a no-op handed all 1,299 buffers against one handed 100 (its first row).
 # XLA's exhaustive Triton tiling search (`xla_gpu_exhaustive_tiling_search=true`) needs a
 # call of its own: after other variants its compile took as long as theirs (30 s) and it
@@ -156,10 +158,13 @@ export -f cb_summary cb_log cmd_buffer_log
 # (LOOP_GEMM=1, LOOP_GEMM_S seconds, 150 by default; first, as it decides what to build).
 (( ${LOOP_GEMM:-0} )) && step ${LOOP_GEMM_S:-150} python -m experiments.bench_loop_gemm \
   --out "$OUT/results.jsonl" ${LOOP_GEMM_ARGS:-}
-# The layer tail on cold weights: XLA, the persistent kernel, its phases as kernels, and
-# the cost of a grid barrier (TAIL_BENCH=1 by default, TAIL_BENCH_S seconds, 150 by default).
-(( ${TAIL_BENCH:-1} )) && step ${TAIL_BENCH_S:-150} python -m experiments.bench_action_tail \
-  --out "$OUT/results.jsonl" ${TAIL_BENCH_ARGS:-}
+# Each persistent kernel on cold weights against XLA's kernels for it, and the cost of a
+# grid barrier (KERNELS="tail middle head" by default, "" none; KERNEL_BENCH_S seconds
+# each, 120 by default; KERNEL_BENCH_ARGS, e.g. "--variants xla fused:stages=6").
+for k in ${KERNELS-tail middle head}; do
+  step ${KERNEL_BENCH_S:-120} python -m experiments.bench_action_kernels --kernel "$k" \
+    --out "$OUT/results.jsonl" ${KERNEL_BENCH_ARGS:-}
+done
 if (( ${VLOG:-0} )); then
   for f in "" "${separate[@]}"; do
     echo "--- XLA_FLAGS +$f"

@@ -49,14 +49,15 @@ def test_reference_is_dit_block_qkv_before_rotation():
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("programs,stages", [(8, 1), (5, 1), (5, 3)])
-def test_phases_equal_the_reference_fp32(programs, stages):
-  """18 column tiles over 8 programs (2-3 each, the first prefetched unless pipelined) or 5
-  (4 each: rows and tiles dealt unevenly); the norm phase over three 32-wide chunks a
-  plane."""
+@pytest.mark.parametrize("programs,stages,ahead", [(8, 1, 0), (5, 1, 0), (5, 3, 0), (8, 3, 2)])
+def test_phases_equal_the_reference_fp32(programs, stages, ahead):
+  """18 column tiles over 8 programs (2-3 each, the first prefetched: whole, or `ahead` of
+  its 4 chunks where pipelined) or 5 (4 each: rows and tiles dealt unevenly); the norm
+  phase over three 32-wide chunks a plane."""
   w = _weights(jnp.float32)
   x, e0 = _activations()
-  plan = action_head.plan_for(D, I, programs=programs, block_n=16, block_k=16, stages=stages)
+  plan = action_head.plan_for(D, I, programs=programs, block_n=16, block_k=16, stages=stages,
+                              ahead=ahead)
   assert plan.qkv.tiles == 18 and plan.qkv.splits == 1
   want = action_head.reference(x, w, e0, 1e-6, EPS, jnp.float32)
   y, timeouts = action_head.head(x, w, e0, 1e-6, EPS, plan, dtype=jnp.float32, fused=False,
@@ -115,6 +116,8 @@ def test_head_kernel_config_is_checked():
     configs.get("tiny", action_head_kernel=True, action_tail_kernel=True,
                 action_attention_impl="pallas", action_gemm_kernel=("qkv",))
   with pytest.raises(ValueError, match="action_kernel_tiling"):
-    configs.get("tiny", action_kernel_tiling=(48, 128, 4))
+    configs.get("tiny", action_kernel_tiling=(48, 128, 4, 0))
   with pytest.raises(ValueError, match="action_kernel_tiling"):
-    configs.get("tiny", action_kernel_tiling=(64, 128, 0))
+    configs.get("tiny", action_kernel_tiling=(64, 128, 0, 0))
+  with pytest.raises(ValueError, match="action_kernel_tiling"):
+    configs.get("tiny", action_kernel_tiling=(64, 128, 4))

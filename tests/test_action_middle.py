@@ -45,11 +45,11 @@ def test_reference_is_dit_block_attend_context():
   np.testing.assert_allclose(got_q, want_q.reshape(M, D), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("programs,split_o,stages", [(8, False, 1), (4, True, 1),
-                                                     (4, True, 3)])
-def test_phases_equal_the_reference_fp32(programs, split_o, stages):
+@pytest.mark.parametrize("programs,split_o,stages,ahead", [(8, False, 1, 0), (4, True, 1, 0),
+                                                           (4, True, 3, 0), (8, False, 3, 1)])
+def test_phases_equal_the_reference_fp32(programs, split_o, stages, ahead):
   """One item a program a phase, or two; o given merged or as split partials; slabs whole
-  or pipelined K loops."""
+  or pipelined K loops (after `ahead` chunks loaded early)."""
   w = _weights(jnp.float32)
   x, o, e0 = _activations()
   if split_o:  # a split attention's partials: 8 heads of 16, 2 splits
@@ -59,7 +59,7 @@ def test_phases_equal_the_reference_fp32(programs, split_o, stages):
     o = decode_attention.attend(q, *kv, k_splits=2, max_block=16, partials=True,
                                 interpret=True)
   plan = action_middle.plan_for(D, I, programs=programs, block_n=16, block_k=16,
-                                stages=stages)
+                                stages=stages, ahead=ahead)
   want = action_middle.reference(x, o, w, e0, 1e-6, 1e-5, jnp.float32)
   x1, q, timeouts = action_middle.middle(x, o, w, e0, 1e-6, 1e-5, plan, dtype=jnp.float32,
                                          fused=False, interpret=True)

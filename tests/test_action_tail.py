@@ -50,12 +50,14 @@ def test_reference_is_dit_block_finish():
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
-# One item a program a phase, or two (rounds); slabs whole (stages 1) or K loops (3).
-@pytest.mark.parametrize("programs,stages", [(8, 1), (4, 1), (8, 3), (4, 3)])
-def test_phases_equal_the_reference_fp32(programs, stages):
+# One item a program a phase, or two (rounds); slabs whole (stages 1) or K loops (3), after
+# `ahead` chunks loaded early.
+@pytest.mark.parametrize("programs,stages,ahead", [(8, 1, 0), (4, 1, 0), (8, 3, 0), (4, 3, 1)])
+def test_phases_equal_the_reference_fp32(programs, stages, ahead):
   w = _weights(jnp.float32)
   x, c, e0 = _activations()
-  plan = action_tail.plan_for(D, F, programs=programs, block_n=16, block_k=16, stages=stages)
+  plan = action_tail.plan_for(D, F, programs=programs, block_n=16, block_k=16, stages=stages,
+                              ahead=ahead)
   assert plan.up.items == 8 and plan.cross_o.splits * plan.cross_o.tiles >= programs
   want = action_tail.reference(x, c, w, e0, 1e-6, jnp.float32)
   got, timeouts = action_tail.tail(x, c, w, e0, 1e-6, plan, dtype=jnp.float32, fused=False,

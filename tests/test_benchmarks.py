@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from experiments import bench_action_tail, bench_infer, bench_loop_gemm, bench_train, flops
+from experiments import bench_action_kernels, bench_infer, bench_loop_gemm, bench_train, flops
 from wam_jax import configs
 
 
@@ -131,23 +131,35 @@ def test_loop_gemm_bench_agrees_across_layouts_and_kernels():
     bench_loop_gemm.parse("xla:bn=16")
 
 
-def test_action_tail_bench_agrees_with_xla():
-  """The tail bench at 1/16 width (CPU, phases interpreted): the phases' pass equals XLA's
-  to bf16 rounding, the fused kernel is refused by name (it cannot run interpreted) without
-  losing the other rows, and bad variants are refused."""
-  rows = bench_action_tail.main(bench_action_tail.Args(
-      variants=("xla", "phases:programs=8,bn=16,bk=16", "fused"), width=64, ffn=256, layers=2,
-      steps=(1, 2), calls=1, interpret=True))
-  assert [r["variant"] for r in rows] == ["xla", "phases:programs=8,bn=16,bk=16", "fused"]
-  assert rows[0]["layer_mb"] == round((2 * (64 * 64 + 2 * 64 * 256) + 2 * (2 * 64 + 256)) / 1e6, 1)
-  assert rows[1]["timeouts"] == 0 and rows[1]["out_max"] > 1.0
-  assert rows[1]["max_dev_vs_first"] <= 0.05 * rows[1]["out_max"], rows[1]
-  assert "error" in rows[2] and "error" not in rows[1]
-  assert bench_action_tail.parse("barrier:n=4") == ("barrier", {"n": 4})
+@pytest.mark.parametrize("kernel", ["tail", "middle", "head"])
+def test_action_kernel_bench_agrees_with_xla(kernel):
+  """Each kernel's bench at 1/16 width (CPU, phases interpreted): the phases' pass equals
+  XLA's to bf16 rounding, unpipelined or pipelined; the fused kernel is refused by name (it
+  cannot run interpreted) without losing the other rows; bad variants are refused."""
+  variants = ("xla", "phases:programs=8,bn=16,bk=16,stages=1",
+              "phases:programs=8,bn=16,bk=16,stages=3", "fused")
+  args = bench_action_kernels.Args(kernel=kernel, variants=variants, width=64, ffn=256,
+                                   inner=128, layers=2, steps=(1, 2), calls=1, interpret=True)
+  rows = bench_action_kernels.main(args)
+  assert [r["variant"] for r in rows] == list(variants)
+  mb = {"tail": 2 * (64 * 64 + 2 * 64 * 256) + 2 * (2 * 64 + 256),
+        "middle": 2 * (128 * 64 + 64 * 64) + 2 * 5 * 64,
+        "head": 2 * 64 * 384 + 2 * 384 + 4 * 2 * 128}[kernel] + 4 * 6 * 64
+  assert rows[0]["layer_mb"] == round(mb / 1e6, 1)
+  assert bench_action_kernels.layer_bytes(args) == mb
+  for row in rows[1:3]:
+    assert row["timeouts"] == 0 and row["out_max"] > 1.0
+    assert row["max_dev_vs_first"] <= 0.05 * row["out_max"], row
+  assert "error" in rows[3] and "error" not in rows[1]
+
+
+def test_action_kernel_bench_variants_are_checked():
+  assert bench_action_kernels.parse("barrier:n=4") == ("barrier", {"n": 4})
+  assert bench_action_kernels.parse("fused:stages=3,bn=64") == ("fused", {"stages": 3, "bn": 64})
   with pytest.raises(ValueError, match="not understood"):
-    bench_action_tail.parse("xla:bn=16")
+    bench_action_kernels.parse("xla:bn=16")
   with pytest.raises(ValueError, match="unknown implementation"):
-    bench_action_tail.parse("triton")
+    bench_action_kernels.parse("triton")
 
 
 @pytest.mark.slow

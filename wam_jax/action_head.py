@@ -36,12 +36,13 @@ class Plan:
 
 def plan_for(d: int, inner: int, programs: int = 128,
              block_n: int = persistent.TILING[0], block_k: int = persistent.TILING[1],
-             num_warps: int = 4, stages: int = persistent.TILING[2]) -> Plan:
+             num_warps: int = 4, stages: int = persistent.TILING[2],
+             ahead: int = persistent.TILING[3]) -> Plan:
   """wam-5b's 1024 -> 9216 at 128 programs: 144 tiles of 64 columns (288 of 32), unsplit
   (1-2 a program; a K-split would add fp32 partials of the whole width to the norm
   phase)."""
   return Plan(programs, persistent.tiling(3 * inner, d, programs, block_n, block_k, stages,
-                                          split=False), num_warps)
+                                          split=False, ahead=ahead), num_warps)
 
 
 @jax.tree_util.register_dataclass

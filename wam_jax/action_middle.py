@@ -37,10 +37,12 @@ class Plan:
 
 def plan_for(d: int, inner: int, programs: int = 128,
              block_n: int = persistent.TILING[0], block_k: int = persistent.TILING[1],
-             num_warps: int = 4, stages: int = persistent.TILING[2]) -> Plan:
+             num_warps: int = 4, stages: int = persistent.TILING[2],
+             ahead: int = persistent.TILING[3]) -> Plan:
   """wam-5b's 3072 -> 1024 and 1024 -> 1024 at 128 programs: 16 tiles x 8 splits each
   (64 columns; 32 x 4 at 32)."""
-  tiling = lambda n, k: persistent.tiling(n, k, programs, block_n, block_k, stages)
+  tiling = lambda n, k: persistent.tiling(n, k, programs, block_n, block_k, stages,
+                                          ahead=ahead)
   return Plan(programs, tiling(d, inner), tiling(d, d), num_warps)
 
 

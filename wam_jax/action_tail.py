@@ -43,12 +43,13 @@ class Plan:
 
 def plan_for(d: int, f: int, programs: int = 128,
              block_n: int = persistent.TILING[0], block_k: int = persistent.TILING[1],
-             num_warps: int = 4, stages: int = persistent.TILING[2]) -> Plan:
+             num_warps: int = 4, stages: int = persistent.TILING[2],
+             ahead: int = persistent.TILING[3]) -> Plan:
   """Splits that give each GEMM phase one item a program where the widths allow (wam-5b's
   1024 / 4096 at 128 programs, 64 columns: 16 tiles x 8 splits, 128 x 1 (up is unsplit,
   its GELU needs whole sums: 32 columns), 16 x 8)."""
   tiling = functools.partial(persistent.tiling, programs=programs, block_n=block_n,
-                             block_k=block_k, stages=stages)
+                             block_k=block_k, stages=stages, ahead=ahead)
   return Plan(programs, tiling(d, d), tiling(f, d, split=False), tiling(d, f), num_warps)
 
 

@@ -302,9 +302,9 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
 
 def kernel_plan(cfg: ModelConfig) -> dict:
   """The persistent kernels' `plan_for` options from the config."""
-  block_n, block_k, stages = cfg.action_kernel_tiling
+  block_n, block_k, stages, ahead = cfg.action_kernel_tiling
   return dict(programs=cfg.action_tail_programs, block_n=block_n, block_k=block_k,
-              stages=stages)
+              stages=stages, ahead=ahead)
 
 
 def action_gemms(cfg: ModelConfig) -> dict[str, layers.Gemm]:

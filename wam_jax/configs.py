@@ -120,10 +120,11 @@ class ModelConfig:
   # With the tail kernel and the Pallas loop, the layer's head too (adaLN 1, q|k|v, the q
   # and k norms: `wam_jax.action_head`), by as many programs.
   action_head_kernel: bool = False
-  # The three kernels' GEMM phases: (block_n, block_k, Triton stages). Stages 1 loads a
-  # program's first slab whole into registers, ahead of the barriers; more pipeline a loop
-  # over block_k chunks through shared memory (cp.async), with that many loads in flight.
-  action_kernel_tiling: tuple[int, int, int] = (64, 128, 4)  # = persistent.TILING
+  # The three kernels' GEMM phases: (block_n, block_k, Triton stages, ahead). Stages 1
+  # loads a program's first slab whole into registers, ahead of the barriers; more pipeline
+  # a loop over block_k chunks through shared memory (cp.async), with that many loads in
+  # flight, after `ahead` chunks loaded early into registers.
+  action_kernel_tiling: tuple[int, int, int, int] = (64, 128, 4, 0)  # = persistent.TILING
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
@@ -183,10 +184,10 @@ class ModelConfig:
       raise ValueError(f"{self.name}: action_head_kernel runs the q|k|v GEMM and its norms "
                        "itself (not with action_norm_kernel or its action_gemm_kernel)")
     pow2 = lambda v: v >= 16 and not v & (v - 1)
-    if (len(self.action_kernel_tiling) != 3 or not all(map(pow2, self.action_kernel_tiling[:2]))
-        or self.action_kernel_tiling[2] < 1):
-      raise ValueError(f"{self.name}: action_kernel_tiling={self.action_kernel_tiling} "
-                       "(block_n, block_k: powers of two >= 16; Triton stages >= 1)")
+    tiling = self.action_kernel_tiling
+    if (len(tiling) != 4 or not all(map(pow2, tiling[:2])) or tiling[2] < 1 or tiling[3] < 0):
+      raise ValueError(f"{self.name}: action_kernel_tiling={tiling} (block_n, block_k: "
+                       "powers of two >= 16; Triton stages >= 1; ahead >= 0)")
     if len(self.decode_splits) != 2 or min(self.decode_splits) < 1:
       raise ValueError(f"{self.name}: decode_splits={self.decode_splits} (self, cross), each >= 1")
     for field in ("align_source_block", "align_target_block", "student_block"):

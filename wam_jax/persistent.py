@@ -41,9 +41,9 @@ from jax.experimental.pallas import triton as plgpu
 from wam_jax import decode_attention
 
 SPIN_LIMIT = 1 << 16  # polls of a barrier (~1 us each) before a program gives up, counted
-# (block_n, block_k, stages) of the GEMM phases: the fastest tail measured (session 37, H100:
-# 21.5 us a layer against 26.9 at 32 x 64 x 4 and ~34 unpipelined on an H200).
-TILING = (64, 128, 4)
+# (block_n, block_k, stages, ahead) of the GEMM phases: the fastest tail measured (session
+# 37, H100: 21.5 us a layer against 26.9 at 32 x 64 x 4 and ~34 unpipelined on an H200).
+TILING = (64, 128, 4, 0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,7 +51,9 @@ class Tiling:
   """How a GEMM phase is cut: `block_n` output columns by `splits` slices of the input
   width make its items, dealt round-robin to the programs. `stages` > 1: an item's input
   slice is a loop over `block_k` chunks, software-pipelined by Triton (`stages` loads in
-  flight, through shared memory) instead of loaded whole into registers (`first_slab`)."""
+  flight, through shared memory) instead of loaded whole into registers (`first_slab`);
+  then `ahead` chunks of a program's first item still come into registers early, under the
+  barrier before the phase, and the loop takes the rest."""
 
   n: int
   k: int
@@ -59,6 +61,7 @@ class Tiling:
   block_k: int
   splits: int = 1
   stages: int = 1
+  ahead: int = 0
 
   @property
   def tiles(self) -> int:
@@ -83,7 +86,7 @@ class Tiling:
 
 
 def tiling(n: int, k: int, programs: int, block_n: int = 32, block_k: int = 128,
-           stages: int = 1, split: bool = True) -> Tiling:
+           stages: int = 1, split: bool = True, ahead: int = 0) -> Tiling:
   """K-splits (powers of two) until the items reach `programs` where the widths allow; or,
   `split=False` (an epilogue that needs whole sums), narrower tiles instead, down to 16."""
   bn, bk = min(block_n, n), min(block_k, k)
@@ -92,7 +95,7 @@ def tiling(n: int, k: int, programs: int, block_n: int = 32, block_k: int = 128,
     splits *= 2
   while not split and n // bn < programs and bn > 16 and n % (bn // 2) == 0:
     bn //= 2
-  return Tiling(n, k, bn, bk, splits, stages)
+  return Tiling(n, k, bn, bk, splits, stages, ahead)
 
 
 def num_stages(*tilings: Tiling) -> int:
@@ -106,21 +109,24 @@ def items(count: int, programs: int) -> list[tuple[jax.Array, jax.Array]]:
   return [(p + r * programs, p + r * programs < count) for r in range(pl.cdiv(count, programs))]
 
 
-def slab(w_ref, t: Tiling, item) -> list[jax.Array]:
-  """An item's weights, [block_k, block_n] chunks along its input slice (loads issued now)."""
+def slab(w_ref, t: Tiling, item, chunks: int | None = None) -> list[jax.Array]:
+  """An item's weights, [block_k, block_n] chunks along its input slice (loads issued now):
+  all, or the first `chunks`."""
   col, split = item % t.tiles, item // t.tiles
+  count = t.part // t.block_k if chunks is None else min(chunks, t.part // t.block_k)
   return [w_ref[pl.ds(split * t.part + c * t.block_k, t.block_k),
-                pl.ds(col * t.block_n, t.block_n)] for c in range(t.part // t.block_k)]
+                pl.ds(col * t.block_n, t.block_n)] for c in range(count)]
 
 
 def first_slab(w_ref, t: Tiling, programs: int) -> list[jax.Array] | None:
   """A `Phase.prefetch`: this program's first slab of `t` (more would not fit in registers;
   the later rounds' loads stay in the phase). A program without an item loads the last
-  one's, never used: no load past the weights. None where `t` is pipelined."""
-  if t.stages > 1:
+  one's, never used: no load past the weights. Pipelined, its first `ahead` chunks (None
+  if none)."""
+  if t.stages > 1 and not t.ahead:
     return None
   item, _ = items(t.items, programs)[0]
-  return slab(w_ref, t, jnp.minimum(item, t.items - 1))
+  return slab(w_ref, t, jnp.minimum(item, t.items - 1), t.ahead if t.stages > 1 else None)
 
 
 def product(a_ref, chunks, t: Tiling, item) -> jax.Array:
@@ -135,8 +141,9 @@ def product(a_ref, chunks, t: Tiling, item) -> jax.Array:
   return acc
 
 
-def pipelined_product(a_ref, w_ref, t: Tiling, item) -> jax.Array:
-  """`product` as a loop over the chunks, its loads left to Triton's pipeliner."""
+def pipelined_product(a_ref, w_ref, t: Tiling, item, loaded=()) -> jax.Array:
+  """`product` as a loop over the chunks, its loads left to Triton's pipeliner; the first
+  `len(loaded)` chunks from `loaded`."""
   col, split = item % t.tiles, item // t.tiles
 
   def step(c, acc_MN):
@@ -145,8 +152,9 @@ def pipelined_product(a_ref, w_ref, t: Tiling, item) -> jax.Array:
                                          t.block_n)]
     a = a_ref[:, pl.ds(k, t.block_k)].astype(w.dtype)
     return acc_MN + jnp.dot(a, w, preferred_element_type=jnp.float32)
-  zeros = jnp.zeros((a_ref.shape[0], t.block_n), jnp.float32)
-  return jax.lax.fori_loop(0, t.part // t.block_k, step, zeros)
+  acc = (product(a_ref, loaded, t, item) if loaded
+         else jnp.zeros((a_ref.shape[0], t.block_n), jnp.float32))
+  return jax.lax.fori_loop(len(loaded), t.part // t.block_k, step, acc)
 
 
 def gemm(a_ref, w_ref, t: Tiling, programs: int, epilogue, prefetched=None,
@@ -159,11 +167,11 @@ def gemm(a_ref, w_ref, t: Tiling, programs: int, epilogue, prefetched=None,
   for r, (item, present) in enumerate(items(t.items, programs)):
     @pl.when(present)
     def _():
+      first = prefetched if r == 0 and prefetched is not None else None
       if t.stages > 1:
-        acc = pipelined_product(a_ref, w_ref, t, item)
+        acc = pipelined_product(a_ref, w_ref, t, item, first or ())
       else:
-        chunks = prefetched if r == 0 and prefetched is not None else slab(w_ref, t, item)
-        acc = product(a_ref, chunks, t, item)
+        acc = product(a_ref, first or slab(w_ref, t, item), t, item)
       epilogue(item, item % t.tiles, item // t.tiles, acc)
 
 
@@ -278,9 +286,10 @@ def semaphore() -> jax.Array:
 
 @dataclasses.dataclass(frozen=True)
 class Phase:
-  """`run(r)` writes its outputs through the refs `r` (a dict by name). `prefetch(r)`, in
-  the fused kernel, runs after phase `prefetch_after` (-1: at entry) and its results are
-  `r[name]` when `run` runs (None: no prefetch, or the phases run apart)."""
+  """`run(r)` writes its outputs through the refs `r` (a dict by name). `prefetch(r)` (weight
+  loads only), in the fused kernel, runs after phase `prefetch_after` (-1: at entry), and
+  with the phases apart at the start of its own phase's kernel; its results are `r[name]`
+  when `run` runs (None: no prefetch)."""
 
   run: Callable[[dict], None]
   prefetch: Callable[[dict], object] | None = None
@@ -308,6 +317,8 @@ def _fused_kernel(*refs, phases, inputs, outputs, programs):
 def _phase_kernel(*refs, phase, inputs, outputs):
   # refs: the inputs, the state (aliased: read through the outputs), the outputs.
   r = dict(zip(inputs, refs)) | dict(zip(outputs, refs[len(inputs) + len(outputs):]))
+  if phase.prefetch:  # the same loads as fused, so interpreted tests read them too
+    r[phase.name] = phase.prefetch(r)
   phase.run(r)
 
 
