@@ -12,9 +12,10 @@ the stream three times over, and its q is added back; the head's first D columns
 stitching is the same few XLA kernels in every variant. Variants: "xla" (the kernel's
 `reference` under jit), "fused" (the persistent kernel), "phases" (the same phases as a
 kernel each: what the barriers buy over launches), each optionally
-":programs=P,warps=W,bn=N,bk=K,stages=S,ahead=A"; and "barrier:n=N" (a kernel of N grid barriers and
-no work: us a barrier, from the slope over N). Rows carry us a layer, the weights' TB/s, the
-barrier timeouts (must be 0) and the max deviation from the first variant after one pass.
+":programs=P,per_sm=C,warps=W,bn=N,bk=K,stages=S,ahead=A" (`persistent.Tiling`, `call`);
+and "barrier:n=N" (a kernel of N grid barriers and no work: us a barrier, from the slope
+over N). Rows carry us a layer, the weights' TB/s, the barrier timeouts (must be 0) and the
+max deviation from the first variant after one pass.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from wam_jax import action_head, action_middle, action_tail, persistent
 # H200: "barrier:n=4" 1.66 us a kernel, "barrier:n=36" 2.88), so barriers are not default.
 DEFAULT_VARIANTS = ("xla", "fused", "fused:stages=1,bn=32", "fused:ahead=1", "fused:ahead=2",
                     "fused:warps=8", "fused:stages=6", "fused:bn=128,bk=64",
-                    "fused:programs=96")
+                    "fused:programs=96", "fused:programs=256,per_sm=2")
 EPS, Q_EPS, QK_EPS = 1e-6, 1e-6, (1e-6, 1e-6)
 
 
@@ -64,7 +65,7 @@ def parse(variant: str) -> tuple[str, dict]:
     raise ValueError(f"variant {variant!r}: unknown implementation {impl!r}")
   opts = {k: int(v) for k, v in (kv.split("=") for kv in rest.split(",") if kv)}
   allowed = ({"n", "programs"} if impl == "barrier"
-             else {"programs", "warps", "bn", "bk", "stages", "ahead"})
+             else {"programs", "per_sm", "warps", "bn", "bk", "stages", "ahead"})
   if set(opts) - allowed or (opts and impl == "xla"):
     raise ValueError(f"variant {variant!r}: options {sorted(opts)} not understood")
   return impl, opts
@@ -105,7 +106,8 @@ def make_plan(a: Args, opts: dict):
             block_n=opts.get("bn", persistent.TILING[0]),
             block_k=opts.get("bk", persistent.TILING[1]),
             stages=opts.get("stages", persistent.TILING[2]),
-            ahead=opts.get("ahead", persistent.TILING[3]), num_warps=opts.get("warps", 4))
+            ahead=opts.get("ahead", persistent.TILING[3]), num_warps=opts.get("warps", 4),
+            per_sm=opts.get("per_sm", 1))
   if a.kernel == "tail":
     return action_tail.plan_for(a.width, a.ffn, **kw)
   mod = action_middle if a.kernel == "middle" else action_head

@@ -71,7 +71,7 @@ def pct(xs, q):
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
                 "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits", "max_block",
                 "merge", "own", "fused", "gelu", "norm", "gemm", "gblocks", "rsplits", "tail",
-                "middle", "head", "ktiling", "xla_*")
+                "middle", "head", "ktiling", "kprograms", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -130,6 +130,10 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
     elif key == "ktiling":  # the persistent kernels' GEMM phases: "block_n,block_k,stages"
       tiling = tuple(int(v) for v in value.split(","))  # [,ahead] (0 if not given)
       overrides["action_kernel_tiling"] = tiling + (0,) * (len(tiling) == 3)
+    elif key == "kprograms":  # their grid: "programs[,per_sm]"
+      programs, *per_sm = (int(v) for v in value.split(","))
+      overrides["action_tail_programs"] = programs
+      overrides["action_tail_per_sm"] = per_sm[0] if per_sm else 1
     elif key == "rsplits":  # their split-K GEMMs' splits: "o,cross,ffn"
       overrides["action_residual_splits"] = tuple(int(v) for v in value.split(","))
     else:

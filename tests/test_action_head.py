@@ -121,3 +121,5 @@ def test_head_kernel_config_is_checked():
     configs.get("tiny", action_kernel_tiling=(64, 128, 0, 0))
   with pytest.raises(ValueError, match="action_kernel_tiling"):
     configs.get("tiny", action_kernel_tiling=(64, 128, 4))
+  with pytest.raises(ValueError, match="action_tail_per_sm=0"):
+    configs.get("tiny", action_tail_per_sm=0)

@@ -303,8 +303,8 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
 def kernel_plan(cfg: ModelConfig) -> dict:
   """The persistent kernels' `plan_for` options from the config."""
   block_n, block_k, stages, ahead = cfg.action_kernel_tiling
-  return dict(programs=cfg.action_tail_programs, block_n=block_n, block_k=block_k,
-              stages=stages, ahead=ahead)
+  return dict(programs=cfg.action_tail_programs, per_sm=cfg.action_tail_per_sm,
+              block_n=block_n, block_k=block_k, stages=stages, ahead=ahead)
 
 
 def action_gemms(cfg: ModelConfig) -> dict[str, layers.Gemm]:

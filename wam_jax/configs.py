@@ -114,6 +114,7 @@ class ModelConfig:
   # by this many programs (<= the GPU's SMs: all must be resident at once).
   action_tail_kernel: bool = False
   action_tail_programs: int = 128
+  action_tail_per_sm: int = 1  # > 1: programs up to that many times the SMs, all resident
   # With it, the layer's middle too (the self-attention's split merge, o-projection,
   # residual, norm3, cross q and its norm: `wam_jax.action_middle`), by as many programs.
   action_middle_kernel: bool = False
@@ -183,6 +184,9 @@ class ModelConfig:
     if self.action_head_kernel and (self.action_norm_kernel or "qkv" in self.action_gemm_kernel):
       raise ValueError(f"{self.name}: action_head_kernel runs the q|k|v GEMM and its norms "
                        "itself (not with action_norm_kernel or its action_gemm_kernel)")
+    if self.action_tail_programs < 1 or self.action_tail_per_sm < 1:
+      raise ValueError(f"{self.name}: action_tail_programs={self.action_tail_programs}, "
+                       f"action_tail_per_sm={self.action_tail_per_sm}: each >= 1")
     pow2 = lambda v: v >= 16 and not v & (v - 1)
     tiling = self.action_kernel_tiling
     if (len(tiling) != 4 or not all(map(pow2, tiling[:2])) or tiling[2] < 1 or tiling[3] < 0):

@@ -324,9 +324,12 @@ def _phase_kernel(*refs, phase, inputs, outputs):
 
 def call(phases: list[Phase], inputs: Mapping[str, jax.Array],
          outputs: Mapping[str, jax.ShapeDtypeStruct], *, programs: int, num_warps: int,
-         name: str, num_stages: int = 1, fused: bool = True, interpret: bool = False):
+         name: str, num_stages: int = 1, per_sm: int = 1, fused: bool = True,
+         interpret: bool = False):
   """Run `phases` over `inputs`, writing `outputs` (scratch among them): (outputs by name,
-  barrier timeouts summed over the programs: 0; always 0 unfused)."""
+  barrier timeouts summed over the programs: 0; always 0 unfused). `per_sm` > 1 lets
+  programs exceed the SMs, trusting each SM to hold that many at once (its shared memory
+  and registers must allow it; if not, the barriers time out and say so)."""
   in_names, out_names = tuple(inputs), tuple(outputs)
   shapes = list(outputs.values())
   params = plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages)
@@ -336,10 +339,10 @@ def call(phases: list[Phase], inputs: Mapping[str, jax.Array],
                        "(programs run one after another): fused=False")
     device = jax.devices()[0]
     sms = getattr(device, "core_count", None) if device.platform == "gpu" else None
-    if sms is not None and programs > sms:
-      raise ValueError(f"{name}: {programs} programs on a {device.device_kind} of {sms} SMs: "
-                       "not all resident at once, its grid barriers would never open "
-                       "(set action_tail_programs <= the SMs)")
+    if sms is not None and programs > sms * per_sm:
+      raise ValueError(f"{name}: {programs} programs on a {device.device_kind} of {sms} SMs "
+                       f"({per_sm} an SM): not all resident at once, its grid barriers would "
+                       "never open (set action_tail_programs <= the SMs x action_tail_per_sm)")
     outs = pl.pallas_call(
         functools.partial(_fused_kernel, phases=tuple(phases), inputs=in_names,
                           outputs=out_names, programs=programs),
