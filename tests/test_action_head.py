@@ -1,12 +1,15 @@
 """The action layer's head as a persistent kernel: its math, its phases, its refusals."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
 
-from wam_jax import action_head, blocks, configs, layers
+from wam_jax import action_head, blocks, configs, inference, layers, persistent, serving
+from wam_jax.model import WorldActionModel
 from test_residual_norm import _model, velocity_in_both_layouts
 
 M, D, I = 16, 64, 96  # I = 3 x 32: the norm phase's rows come in chunks, as 3072 does
@@ -123,3 +126,29 @@ def test_head_kernel_config_is_checked():
     configs.get("tiny", action_kernel_tiling=(64, 128, 4))
   with pytest.raises(ValueError, match="action_tail_per_sm=0"):
     configs.get("tiny", action_tail_per_sm=0)
+
+
+def test_kernel_vectors_are_one_buffer_a_layer():
+  """With the kernels on, `serving.prepare` copies each action block's kernel vectors into
+  one buffer, read back as views equal to the leaves (dtype kept), and the Planner hands the
+  kernels one buffer a layer instead of nine (the leaves themselves stacked, as without the
+  kernels)."""
+  on = configs.get("tiny", action_attention_impl="pallas", action_tail_kernel=True,
+                   action_middle_kernel=True, action_head_kernel=True, action_tail_programs=8)
+  off = dataclasses.replace(on, action_tail_kernel=False, action_middle_kernel=False,
+                            action_head_kernel=False)
+  served = serving.prepare(WorldActionModel(on, rngs=nnx.Rngs(0)))
+  block = served.blocks[1].action
+  packed = block.packed_vectors()
+  assert set(packed) == set(blocks.KERNEL_VECTORS)
+  for path, view in packed.items():
+    leaf = block._vector(path)[...]
+    assert view.offset % blocks.VECTOR_ALIGN == 0 and view.dtype == leaf.dtype
+    np.testing.assert_array_equal(persistent.value(view), leaf)
+  assert isinstance(block.tail_weights().up_bias, persistent.Packed)
+  assert not isinstance(persistent.values(block.tail_weights()).up_bias, persistent.Packed)
+  buffers = lambda cfg: len(inference.Planner(WorldActionModel(cfg, rngs=nnx.Rngs(0)), 2).leaves)
+  assert buffers(on) == buffers(off) + on.num_layers
+  block.kernel_vectors = nnx.Param(jnp.zeros(8))
+  with pytest.raises(ValueError, match="pack_vectors again"):
+    block.packed_vectors()

@@ -62,6 +62,7 @@ def reference(x_MD, w: Weights, e0_M6D, eps: float, qk_eps: tuple[float, float],
               dtype=jnp.bfloat16) -> jax.Array:
   """The head in jnp, as `DiTBlock.qkv` computes it before the rotation: y [M, 3 I]
   `dtype`, its q and k planes normed."""
+  w = persistent.values(w)
   m, d = x_MD.shape
   mod = lambda k: (w.table[k] + e0_M6D[:, k].astype(jnp.float32))[None]  # [1, M, D]
   h = layers.adaln(x_MD[None].astype(jnp.float32), mod(0), mod(1), eps)

@@ -66,6 +66,7 @@ class Weights:
 def reference(x_MD, o, w: Weights, e0_M6D, eps: float, q_eps: float, dtype=jnp.bfloat16):
   """The middle in jnp, as `DiTBlock.attend_context` computes it around its cross-attention
   (o [M, I], or `Partials` merged first): (x1 [M, D] fp32, q [M, D] `dtype`, normed)."""
+  w = persistent.values(w)
   if isinstance(o, Partials):
     o = o.merged(dtype).reshape(x_MD.shape[0], -1)
   gate = w.table[2].astype(jnp.float32) + e0_M6D[:, 2].astype(jnp.float32)

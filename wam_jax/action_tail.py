@@ -73,6 +73,7 @@ class Weights:
 def reference(x_MD, c_MD, w: Weights, e0_M6D, eps: float, dtype=jnp.bfloat16) -> jax.Array:
   """The tail in jnp, as `DiTBlock.finish` computes it after the cross-attention core (c
   [M, D], or `Partials` merged first)."""
+  w = persistent.values(w)
   if isinstance(c_MD, Partials):
     c_MD = c_MD.merged(dtype).reshape(x_MD.shape[0], -1)
   mod = lambda k: (w.table[k] + e0_M6D[:, k].astype(jnp.float32))[None, None]

@@ -22,10 +22,16 @@ import jax.numpy as jnp
 from flax import nnx
 
 from wam_jax import (action_head, action_middle, action_tail, attention, axes,
-                     decode_attention, layers, residual_norm, rope, row_gemm)
+                     decode_attention, layers, persistent, residual_norm, rope, row_gemm)
 from wam_jax.configs import ModelConfig
 
 ACT = (axes.BATCH, axes.SEQ, axes.EMBED)
+# The action kernels' vectors (`action_head`'s table, `action_middle`'s, `action_tail`'s),
+# by path in a `DiTBlock`: what `DiTBlock.pack_vectors` packs into one buffer a layer.
+KERNEL_VECTORS = ("modulation", "self_attn/o/bias", "norm3/scale", "norm3/bias",
+                  "cross_attn/q/bias", "cross_attn/norm_q/scale", "cross_attn/o/bias",
+                  "ffn/fc1/bias", "ffn/fc2/bias")
+VECTOR_ALIGN = 64  # elements: each packed vector starts 256-byte aligned
 HEADS = (axes.BATCH, axes.SEQ, axes.HEADS, axes.HEAD_DIM)
 
 
@@ -160,28 +166,68 @@ class DiTBlock(nnx.Module):
     q = self.cross_attn.query(self.norm3(x), g("cross_q"))
     return x, attention.cross_attention(q, ctx_k, ctx_v, ctx_len, implementation, decode)
 
+  def _vector(self, path: str) -> nnx.Variable | None:
+    return functools.reduce(getattr, path.split("/"), self)
+
+  def pack_vectors(self):
+    """Serving layout with the action kernels: `KERNEL_VECTORS` (those present) copied into
+    one flat fp32 buffer, `kernel_vectors` (the originals stay, for XLA's readers), so
+    that the kernels' vectors are one buffer of the call a layer instead of nine."""
+    parts = []
+    for path in KERNEL_VECTORS:
+      v = self._vector(path)
+      if v is not None:
+        flat = jnp.ravel(v[...]).astype(jnp.float32)
+        parts.append(jnp.pad(flat, (0, -flat.size % VECTOR_ALIGN)))
+    self.kernel_vectors = nnx.Param(jnp.concatenate(parts))
+
+  def packed_vectors(self) -> dict[str, persistent.Packed]:
+    """`KERNEL_VECTORS` by path as views into `kernel_vectors` ({} if not packed)."""
+    flat = getattr(self, "kernel_vectors", None)
+    if flat is None:
+      return {}
+    out, offset = {}, 0
+    for path in KERNEL_VECTORS:
+      v = self._vector(path)
+      if v is not None:
+        x = v[...]
+        out[path] = persistent.Packed(flat[...], offset, tuple(x.shape), x.dtype)
+        offset += -(-x.size // VECTOR_ALIGN) * VECTOR_ALIGN
+    if offset != flat.shape[0]:
+      raise ValueError(f"kernel_vectors holds {flat.shape[0]} elements, the block's vectors "
+                       f"{offset}: pack_vectors again after changing them")
+    return out
+
+  def _kernel_vector(self, packed: dict, path: str, lin: layers.Linear | None = None):
+    """A kernel's vector: its packed view, else the leaf (a Linear's bias: zeros if none)."""
+    if path in packed:
+      return packed[path]
+    return _bias(lin, lin.kernel.shape[-1]) if lin is not None else self._vector(path)[...]
+
   def tail_weights(self) -> action_tail.Weights:
     """The weights of `finish` after the cross-attention core, for `action_tail`."""
     o, fc1, fc2 = self.cross_attn.o, self.ffn.fc1, self.ffn.fc2
-    bias = lambda lin: _bias(lin, lin.kernel.shape[-1])
-    return action_tail.Weights(o.kernel[...], bias(o), fc1.kernel[...], bias(fc1),
-                               fc2.kernel[...], bias(fc2), self.modulation[...])
+    vec = functools.partial(self._kernel_vector, self.packed_vectors())
+    return action_tail.Weights(o.kernel[...], vec("cross_attn/o/bias", o), fc1.kernel[...],
+                               vec("ffn/fc1/bias", fc1), fc2.kernel[...],
+                               vec("ffn/fc2/bias", fc2), vec("modulation"))
 
   def head_weights(self) -> action_head.Weights:
     """The weights of `qkv` before the rotation, for `action_head` (serving layout: fused
     q|k|v and joint q/k norms)."""
     qkv = self.self_attn.qkv
     return action_head.Weights(qkv.kernel[...], _bias(qkv, qkv.kernel.shape[-1]),
-                               self.self_attn.norm_qk.scale[...], self.modulation[...])
+                               self.self_attn.norm_qk.scale[...],
+                               self._kernel_vector(self.packed_vectors(), "modulation"))
 
   def middle_weights(self) -> action_middle.Weights:
     """The weights of `attend_context` around its cross-attention core, for
     `action_middle`."""
     o, q = self.self_attn.o, self.cross_attn.q
-    bias = lambda lin: _bias(lin, lin.kernel.shape[-1])
-    return action_middle.Weights(o.kernel[...], bias(o), self.norm3.scale[...],
-                                 self.norm3.bias[...], q.kernel[...], bias(q),
-                                 self.cross_attn.norm_q.scale[...], self.modulation[...])
+    vec = functools.partial(self._kernel_vector, self.packed_vectors())
+    return action_middle.Weights(o.kernel[...], vec("self_attn/o/bias", o), vec("norm3/scale"),
+                                 vec("norm3/bias"), q.kernel[...], vec("cross_attn/q/bias", q),
+                                 vec("cross_attn/norm_q/scale"), vec("modulation"))
 
   def finish(self, x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_len, implementation=None,
              decode=None, gemms: Mapping[str, layers.Gemm] | None = None):

@@ -93,6 +93,10 @@ TAIL_KEEP = ("blocks/*/action/cross_attn/o/bias", "blocks/*/action/ffn/fc1/bias"
              "blocks/*/action/ffn/fc2/bias", "blocks/*/action/modulation")
 MIDDLE_KEEP = ("blocks/*/action/self_attn/o/bias", "blocks/*/action/norm3/*",
                "blocks/*/action/cross_attn/q/bias", "blocks/*/action/cross_attn/norm_q/scale")
+# ...unless `serving.prepare` packed them into one buffer a layer (`DiTBlock.pack_vectors`):
+# then only that stays whole (30 buffers instead of 270), and the originals, read by XLA
+# alone, are stacked.
+KERNEL_KEEP = ("blocks/*/action/kernel_vectors",)
 PACKINGS = ("vectors", "none", "layers", "stack", "small", "norms")
 DEFAULT_PACKING = "vectors"
 
@@ -151,8 +155,11 @@ class Planner:
       names = _names(params)
       patterns = tuple(pack_keep) + {"norms": ("*/bias",), "vectors": STACK_KEEP + MATRICES,
                                      "layers": STACK_KEEP + MATRICES}.get(pack_weights, ())
-      patterns += (TAIL_KEEP if model.config.action_tail_kernel else ()) + (
-          MIDDLE_KEEP if model.config.action_middle_kernel else ())
+      if any(fnmatch.fnmatchcase(name, KERNEL_KEEP[0]) for name in names):
+        patterns += KERNEL_KEEP
+      else:
+        patterns += (TAIL_KEEP if model.config.action_tail_kernel else ()) + (
+            MIDDLE_KEEP if model.config.action_middle_kernel else ())
       keep = [any(fnmatch.fnmatchcase(name, p) for p in patterns) for name in names]
       groups = [_layer(name) for name in names] if pack_weights == "layers" else None
       self.packing = packing = (

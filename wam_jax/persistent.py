@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Callable, Mapping
 
 import jax
@@ -285,6 +286,85 @@ def semaphore() -> jax.Array:
 
 
 @dataclasses.dataclass(frozen=True)
+class Packed:
+  """A vector (or small table) at a static offset of a flat fp32 buffer holding a layer's
+  kernel vectors (`blocks.DiTBlock.packed_vectors`). Handed to `call`, the buffer goes in
+  once for all of them: as inputs of their own they were 9 of a call's buffers a layer,
+  269 a `plan` and ~1 ms of host time (3.7 us a buffer, H100, session 32). `dtype`: the
+  vector's own, restored on every read (fp32 holds bf16 exactly)."""
+
+  flat: jax.Array
+  offset: int
+  shape: tuple[int, ...]
+  dtype: jnp.dtype
+
+  @property
+  def size(self) -> int:
+    return math.prod(self.shape)
+
+  def value(self) -> jax.Array:
+    """The vector in XLA (a static slice: fused into its readers)."""
+    part = jax.lax.slice_in_dim(self.flat, self.offset, self.offset + self.size)
+    return part.reshape(self.shape).astype(self.dtype)
+
+
+def value(x) -> jax.Array:
+  """An array as it is, a `Packed` vector's value."""
+  return x.value() if isinstance(x, Packed) else x
+
+
+def values(weights):
+  """A kernel's `Weights` (a dataclass) with every `Packed` field as its value: for XLA."""
+  return dataclasses.replace(weights, **{f.name: value(getattr(weights, f.name))
+                                         for f in dataclasses.fields(weights)})
+
+
+class _View:
+  """A `Packed` vector inside a kernel: read as its own ref would be, [...], [cols] ([N]) or
+  [k, cols] ([T, N]), cols `pl.ds` or `:`."""
+
+  def __init__(self, ref, offset: int, shape: tuple[int, ...], dtype):
+    self.ref, self.offset, self.shape, self.dtype = ref, offset, shape, dtype
+
+  def __getitem__(self, idx):
+    idx = idx if isinstance(idx, tuple) else (idx,)
+    idx = () if idx == (Ellipsis,) else idx
+    if len(self.shape) == 1 and len(idx) <= 1:
+      row, cols = 0, idx[0] if idx else slice(None)
+    elif len(self.shape) == 2 and len(idx) in (1, 2):
+      row, cols = idx[0], idx[1] if len(idx) == 2 else slice(None)
+    else:
+      raise ValueError(f"a packed {self.shape} read as {idx}: a vector, or a table a row at "
+                       "a time")
+    if isinstance(cols, slice):
+      if cols != slice(None):
+        raise ValueError(f"a packed vector's columns as {cols}: use pl.ds")
+      cols = pl.ds(0, self.shape[-1])
+    start = self.offset + row * self.shape[-1] + cols.start
+    return self.ref[pl.ds(start, cols.size)].astype(self.dtype)
+
+
+def _packed_inputs(inputs: Mapping[str, object]):
+  """(arrays by input name, with each distinct `Packed` buffer once; views: (name, buffer
+  name, offset, shape, dtype) a vector)."""
+  arrays, views, flats = {}, [], {}
+  for name, x in inputs.items():
+    if not isinstance(x, Packed):
+      arrays[name] = x
+      continue
+    key = flats.setdefault(id(x.flat), f"packed{len(flats)}")
+    arrays.setdefault(key, x.flat)
+    views.append((name, key, x.offset, x.shape, jnp.dtype(x.dtype)))
+  return arrays, tuple(views)
+
+
+def _with_views(r: dict, views) -> dict:
+  for name, key, offset, shape, dtype in views:
+    r[name] = _View(r[key], offset, shape, dtype)
+  return r
+
+
+@dataclasses.dataclass(frozen=True)
 class Phase:
   """`run(r)` writes its outputs through the refs `r` (a dict by name). `prefetch(r)` (weight
   loads only), in the fused kernel, runs after phase `prefetch_after` (-1: at entry), and
@@ -297,8 +377,8 @@ class Phase:
   name: str = ""
 
 
-def _fused_kernel(*refs, phases, inputs, outputs, programs):
-  r = dict(zip(inputs + ("sem",) + outputs + ("timeouts",), refs))
+def _fused_kernel(*refs, phases, inputs, views, outputs, programs):
+  r = _with_views(dict(zip(inputs + ("sem",) + outputs + ("timeouts",), refs)), views)
   ahead = {i: [ph for ph in phases if ph.prefetch and ph.prefetch_after == i]
            for i in range(-1, len(phases))}
   for ph in ahead[-1]:
@@ -314,15 +394,16 @@ def _fused_kernel(*refs, phases, inputs, outputs, programs):
   r["timeouts"][pl.program_id(0)] = late
 
 
-def _phase_kernel(*refs, phase, inputs, outputs):
+def _phase_kernel(*refs, phase, inputs, views, outputs):
   # refs: the inputs, the state (aliased: read through the outputs), the outputs.
   r = dict(zip(inputs, refs)) | dict(zip(outputs, refs[len(inputs) + len(outputs):]))
+  r = _with_views(r, views)
   if phase.prefetch:  # the same loads as fused, so interpreted tests read them too
     r[phase.name] = phase.prefetch(r)
   phase.run(r)
 
 
-def call(phases: list[Phase], inputs: Mapping[str, jax.Array],
+def call(phases: list[Phase], inputs: Mapping[str, jax.Array | Packed],
          outputs: Mapping[str, jax.ShapeDtypeStruct], *, programs: int, num_warps: int,
          name: str, num_stages: int = 1, per_sm: int = 1, fused: bool = True,
          interpret: bool = False):
@@ -330,6 +411,7 @@ def call(phases: list[Phase], inputs: Mapping[str, jax.Array],
   barrier timeouts summed over the programs: 0; always 0 unfused). `per_sm` > 1 lets
   programs exceed the SMs, trusting each SM to hold that many at once (its shared memory
   and registers must allow it; if not, the barriers time out and say so)."""
+  inputs, views = _packed_inputs(inputs)
   in_names, out_names = tuple(inputs), tuple(outputs)
   shapes = list(outputs.values())
   params = plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages)
@@ -344,7 +426,7 @@ def call(phases: list[Phase], inputs: Mapping[str, jax.Array],
                        f"({per_sm} an SM): not all resident at once, its grid barriers would "
                        "never open (set action_tail_programs <= the SMs x action_tail_per_sm)")
     outs = pl.pallas_call(
-        functools.partial(_fused_kernel, phases=tuple(phases), inputs=in_names,
+        functools.partial(_fused_kernel, phases=tuple(phases), inputs=in_names, views=views,
                           outputs=out_names, programs=programs),
         grid=(programs,), out_shape=shapes + [jax.ShapeDtypeStruct((programs,), jnp.int32)],
         name=name, compiler_params=params)(*inputs.values(), semaphore())
@@ -353,7 +435,8 @@ def call(phases: list[Phase], inputs: Mapping[str, jax.Array],
   n_in = len(in_names)
   for i, ph in enumerate(phases):
     state = pl.pallas_call(
-        functools.partial(_phase_kernel, phase=ph, inputs=in_names, outputs=out_names),
+        functools.partial(_phase_kernel, phase=ph, inputs=in_names, views=views,
+                          outputs=out_names),
         grid=(programs,), out_shape=shapes,
         input_output_aliases={n_in + k: k for k in range(len(state))},
         interpret=interpret, name=f"{name}_{i}", compiler_params=params)(

@@ -16,7 +16,9 @@ self-attention q|k|v and cross-attention k|v fused, and matmul weights cast to t
 dtype (norms and modulation tables stay fp32). With both, the 30 layers' action
 cross-attention k|v of the (per-call) action context become one weight,
 `action_context_kv`: XLA merged those GEMMs anyway, over a concatenation of the 30 weights
-that it copied on every prefill (126 MB; deviceless H100 compile). The proprio token's video
+that it copied on every prefill (126 MB; deviceless H100 compile). With the action layer's
+persistent kernels on, each action block's kernel vectors are also copied into one buffer
+(`DiTBlock.pack_vectors`). The proprio token's video
 cross-attention K/V come straight from the 80-dim state (`layers.compose` of its embedding
 and the k|v projection): 30 x 1 MB of weights read per prefill instead of 30 x 37.7 MB.
 Outputs equal the training layout's up to float rounding. It is for `inference.prefill` /
@@ -61,6 +63,9 @@ def prepare(model: WorldActionModel, *, fuse: bool = True, unstack: bool = True,
       served.action_context_kv = layers.FusedLinear([c.kv for c in crosses])
       for c in crosses:
         c.kv = None
+    if served.config.action_tail_kernel:  # the kernels' vectors: one buffer a layer
+      for blk in served.blocks:
+        blk.action.pack_vectors()
   return served
 
 
