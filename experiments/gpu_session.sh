@@ -45,11 +45,12 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # Session 33: `P pack=layers` (806 buffers) 31.5 against 30.7 on an H100, compile 19.5 s
 # against 34.8; `P gemm=all` (the loop GEMMs in Pallas) 32.4 against 28.9 on an H200.
 # Sessions 34 and 36 built the action layer's tail, middle and head as persistent Pallas
-# kernels (deviceless: 5 kernels a layer instead of 17). Session 37 timed them: pipelined
-# GEMM phases (`ktiling`, default 64,128,4) brought `plan` from +6.7 ms over `P` to +3.0
-# (all three) and +2.2 (tail and middle) on an H100: so by default `P tail=1 middle=1
-# head=1`, `P tail=1 middle=1` and `P`, traced (`trace_plan.launch` splits the host time
-# before the first kernel). `bench_dispatch` (DISPATCH=1, on by
+# kernels (deviceless: 5 kernels a layer instead of 17). Session 37 timed them against `P`:
+# unpipelined +12.3 ms a `plan` (H200); pipelined GEMM phases (`ktiling`) +6.7 at 32,64,4
+# (H200), +3.0 at 64,128,4, the default (H100; +2.2 without the head), with 269 more
+# buffers than `P`, since cut to 30. So by default `P tail=1 middle=1 head=1`, `P tail=1
+# middle=1` and `P`, traced (`trace_plan.launch` splits the host time before the first
+# kernel). `bench_dispatch` (DISPATCH=1, on by
 # default) times a no-op handed all 1,299 buffers against one handed 100 (its first row).
 # XLA's exhaustive Triton tiling search (`xla_gpu_exhaustive_tiling_search=true`) needs a
 # call of its own: after other variants its compile took as long as theirs (30 s) and it

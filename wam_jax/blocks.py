@@ -26,13 +26,13 @@ from wam_jax import (action_head, action_middle, action_tail, attention, axes,
 from wam_jax.configs import ModelConfig
 
 ACT = (axes.BATCH, axes.SEQ, axes.EMBED)
+HEADS = (axes.BATCH, axes.SEQ, axes.HEADS, axes.HEAD_DIM)
 # The action kernels' vectors (`action_head`'s table, `action_middle`'s, `action_tail`'s),
 # by path in a `DiTBlock`: what `DiTBlock.pack_vectors` packs into one buffer a layer.
 KERNEL_VECTORS = ("modulation", "self_attn/o/bias", "norm3/scale", "norm3/bias",
                   "cross_attn/q/bias", "cross_attn/norm_q/scale", "cross_attn/o/bias",
                   "ffn/fc1/bias", "ffn/fc2/bias")
 VECTOR_ALIGN = 64  # elements: each packed vector starts 256-byte aligned
-HEADS = (axes.BATCH, axes.SEQ, axes.HEADS, axes.HEAD_DIM)
 
 
 class Attention(nnx.Module):

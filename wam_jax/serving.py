@@ -18,9 +18,9 @@ cross-attention k|v of the (per-call) action context become one weight,
 `action_context_kv`: XLA merged those GEMMs anyway, over a concatenation of the 30 weights
 that it copied on every prefill (126 MB; deviceless H100 compile). With the action layer's
 persistent kernels on, each action block's kernel vectors are also copied into one buffer
-(`DiTBlock.pack_vectors`). The proprio token's video
-cross-attention K/V come straight from the 80-dim state (`layers.compose` of its embedding
-and the k|v projection): 30 x 1 MB of weights read per prefill instead of 30 x 37.7 MB.
+(`DiTBlock.pack_vectors`). The proprio token's video cross-attention K/V come straight
+from the 80-dim state (`layers.compose` of its embedding and the k|v projection): 30 x 1
+MB of weights read per prefill instead of 30 x 37.7 MB.
 Outputs equal the training layout's up to float rounding. It is for `inference.prefill` /
 `sample_actions` only: train, checkpoint and export the original.
 """
