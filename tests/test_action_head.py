@@ -141,6 +141,7 @@ def test_kernel_vectors_are_one_buffer_a_layer():
   block = served.blocks[1].action
   packed = block.packed_vectors()
   assert set(packed) == set(blocks.KERNEL_VECTORS)
+  assert len({id(view.flat) for view in packed.values()}) == 1  # one kernel input for all
   for path, view in packed.items():
     leaf = block._vector(path)[...]
     assert view.offset % blocks.VECTOR_ALIGN == 0 and view.dtype == leaf.dtype

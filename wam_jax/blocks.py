@@ -186,15 +186,15 @@ class DiTBlock(nnx.Module):
     flat = getattr(self, "kernel_vectors", None)
     if flat is None:
       return {}
-    out, offset = {}, 0
+    buffer, out, offset = flat[...], {}, 0  # one array: `persistent.call` passes it once
     for path in KERNEL_VECTORS:
       v = self._vector(path)
       if v is not None:
         x = v[...]
-        out[path] = persistent.Packed(flat[...], offset, tuple(x.shape), x.dtype)
+        out[path] = persistent.Packed(buffer, offset, tuple(x.shape), x.dtype)
         offset += -(-x.size // VECTOR_ALIGN) * VECTOR_ALIGN
-    if offset != flat.shape[0]:
-      raise ValueError(f"kernel_vectors holds {flat.shape[0]} elements, the block's vectors "
+    if offset != buffer.shape[0]:
+      raise ValueError(f"kernel_vectors holds {buffer.shape[0]} elements, the block's vectors "
                        f"{offset}: pack_vectors again after changing them")
     return out
 
