@@ -32,7 +32,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 from experiments import benchlog
-from experiments.bench_loop_gemm import pass_seconds
+from experiments.bench_loop_gemm import pass_seconds, streaming
 from wam_jax import action_head, action_middle, action_tail, persistent
 
 # Around the default tiling (`persistent.TILING`). A barrier measured ~0.04 us (session 37,
@@ -194,10 +194,8 @@ def main(a: Args) -> list[dict]:
         us = 1e6 * pass_seconds(lambda s: compiled(x, weights, s), a.steps, a.calls) / a.layers
         ref = got if ref is None else ref
         row.update(layer_mb=round(nbytes / 1e6, 1), floor_us_per_layer=round(floor_us, 2),
-                   us_per_layer=round(us, 2), tb_s=round(nbytes / us / 1e6, 2),
-                   vs_floor=round(us / floor_us, 2), timeouts=int(timeouts),
-                   max_dev_vs_first=float(np.abs(got - ref).max()),
-                   out_max=float(np.abs(ref).max()))
+                   us_per_layer=round(us, 2), timeouts=int(timeouts),
+                   **streaming(nbytes, us, floor_us, got, ref))
     except Exception as e:  # one variant Triton rejects must not lose the others
       row["error"] = f"{type(e).__name__}: {str(e)[:400]}"
     rows.append(benchlog.emit(row, a.out))

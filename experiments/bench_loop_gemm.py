@@ -157,6 +157,13 @@ def run_variant(a: Args, variant: str, x, weights, options) -> tuple[float, np.n
   return pass_seconds(lambda steps: compiled(x, weights, steps), a.steps, a.calls), one_pass
 
 
+def streaming(nbytes: int, us: float, floor_us: float, got, ref) -> dict:
+  """A row's rate fields for `nbytes` read in `us`, and its output's agreement with the
+  first variant's (`ref`)."""
+  return dict(tb_s=round(nbytes / us / 1e6, 2), vs_floor=round(us / floor_us, 2),
+              max_dev_vs_first=float(np.abs(got - ref).max()), out_max=float(np.abs(ref).max()))
+
+
 def pass_seconds(call, steps: tuple[int, int], calls: int) -> float:
   """(t(R2) - t(R1)) / (R2 - R1) of `call(R)`, a program looping R passes, medians of
   `calls` timed calls each after a warm one: one pass without the call's host time."""
@@ -196,9 +203,7 @@ def main(a: Args) -> list[dict]:
                  us_per_kernel=round(us / (NORM_KERNELS if impl == "norms" else len(SHAPES)), 2))
       if impl != "norms":
         ref = got if ref is None else ref
-        row.update(tb_s=round(layer_bytes / us / 1e6, 2), vs_floor=round(us / floor_us, 2),
-                   max_dev_vs_first=float(np.abs(got - ref).max()),
-                   out_max=float(np.abs(ref).max()))
+        row.update(streaming(layer_bytes, us, floor_us, got, ref))
     except Exception as e:  # one tiling Triton rejects must not lose the others
       row["error"] = f"{type(e).__name__}: {str(e)[:300]}"
     rows.append(benchlog.emit(row, a.out))

@@ -26,24 +26,19 @@ from wam_jax import layers, persistent
 
 
 @dataclasses.dataclass(frozen=True)
-class Plan:
-  """Programs and the GEMM's tiling (`plan_for`)."""
+class Plan(persistent.Plan):
+  """The grid and the GEMM's tiling (`plan_for`)."""
 
-  programs: int
   qkv: persistent.Tiling
-  num_warps: int = 4
-  per_sm: int = 1  # programs an SM may hold (all must be resident: `persistent.call`)
 
 
-def plan_for(d: int, inner: int, programs: int = 128,
-             block_n: int = persistent.TILING[0], block_k: int = persistent.TILING[1],
-             num_warps: int = 4, stages: int = persistent.TILING[2],
-             ahead: int = persistent.TILING[3], per_sm: int = 1) -> Plan:
+def plan_for(d: int, inner: int, programs: int = 128, num_warps: int = 4, per_sm: int = 1,
+             **tiling) -> Plan:
   """wam-5b's 1024 -> 9216 at 128 programs: 144 tiles of 64 columns (288 of 32), unsplit
   (1-2 a program; a K-split would add fp32 partials of the whole width to the norm
-  phase)."""
-  return Plan(programs, persistent.tiling(3 * inner, d, programs, block_n, block_k, stages,
-                                          split=False, ahead=ahead), num_warps, per_sm)
+  phase). `tiling`: `persistent.tiler`'s."""
+  t = persistent.tiler(programs, **tiling)
+  return Plan(programs, t(3 * inner, d, split=False), num_warps=num_warps, per_sm=per_sm)
 
 
 @jax.tree_util.register_dataclass
@@ -152,10 +147,7 @@ def head(x_MD, w: Weights, e0_M6D, eps: float, qk_eps: tuple[float, float],
                 qkv=w.qkv.astype(dtype), qkv_bias=w.qkv_bias, qk_scale=w.qk_scale)
   s = jax.ShapeDtypeStruct
   outputs = dict(h1=s((m, d), dtype), y=s((m, 3 * inner), dtype))
-  outs, timeouts = persistent.call(_phases(plan, eps, qk_eps), inputs, outputs,
-                                   programs=plan.programs, per_sm=plan.per_sm,
-                                   num_warps=plan.num_warps,
-                                   num_stages=plan.qkv.stages,
+  outs, timeouts = persistent.call(_phases(plan, eps, qk_eps), inputs, outputs, plan,
                                    name="action_head", fused=fused, interpret=interpret)
   return outs["y"], timeouts
 

@@ -26,25 +26,19 @@ Partials = decode_attention.Partials
 
 
 @dataclasses.dataclass(frozen=True)
-class Plan:
-  """Programs and tilings (`plan_for`)."""
+class Plan(persistent.Plan):
+  """The grid and tilings (`plan_for`)."""
 
-  programs: int
   o: persistent.Tiling
   q: persistent.Tiling
-  num_warps: int = 4
-  per_sm: int = 1  # programs an SM may hold (all must be resident: `persistent.call`)
 
 
-def plan_for(d: int, inner: int, programs: int = 128,
-             block_n: int = persistent.TILING[0], block_k: int = persistent.TILING[1],
-             num_warps: int = 4, stages: int = persistent.TILING[2],
-             ahead: int = persistent.TILING[3], per_sm: int = 1) -> Plan:
+def plan_for(d: int, inner: int, programs: int = 128, num_warps: int = 4, per_sm: int = 1,
+             **tiling) -> Plan:
   """wam-5b's 3072 -> 1024 and 1024 -> 1024 at 128 programs: 16 tiles x 8 splits each
-  (64 columns; 32 x 4 at 32)."""
-  tiling = lambda n, k: persistent.tiling(n, k, programs, block_n, block_k, stages,
-                                          ahead=ahead)
-  return Plan(programs, tiling(d, inner), tiling(d, d), num_warps, per_sm)
+  (64 columns; 32 x 4 at 32). `tiling`: `persistent.tiler`'s."""
+  t = persistent.tiler(programs, **tiling)
+  return Plan(programs, t(d, inner), t(d, d), num_warps=num_warps, per_sm=per_sm)
 
 
 @jax.tree_util.register_dataclass
@@ -147,10 +141,7 @@ def middle(x_MD, o, w: Weights, e0_M6D, eps: float, q_eps: float, plan: Plan | N
   outputs.update(p_o=s((plan.o.splits, m, d), jnp.float32), x1=s((m, d), jnp.float32),
                  h3=s((m, d), dtype), p_q=s((plan.q.splits, m, d), jnp.float32),
                  q=s((m, d), dtype))
-  outs, timeouts = persistent.call(_phases(plan, eps, q_eps, merge), inputs, outputs,
-                                   programs=plan.programs, per_sm=plan.per_sm,
-                                   num_warps=plan.num_warps,
-                                   num_stages=persistent.num_stages(plan.o, plan.q),
+  outs, timeouts = persistent.call(_phases(plan, eps, q_eps, merge), inputs, outputs, plan,
                                    name="action_middle", fused=fused, interpret=interpret)
   return outs["x1"], outs["q"], timeouts
 

@@ -18,7 +18,6 @@ bf16). Letters: M rows (batch x tokens), D width, F FFN width.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -31,28 +30,22 @@ Partials = decode_attention.Partials
 
 
 @dataclasses.dataclass(frozen=True)
-class Plan:
-  """Programs and tilings (`plan_for`)."""
+class Plan(persistent.Plan):
+  """The grid and tilings (`plan_for`)."""
 
-  programs: int
   cross_o: persistent.Tiling
   up: persistent.Tiling
   down: persistent.Tiling
-  num_warps: int = 4
-  per_sm: int = 1  # programs an SM may hold (all must be resident: `persistent.call`)
 
 
-def plan_for(d: int, f: int, programs: int = 128,
-             block_n: int = persistent.TILING[0], block_k: int = persistent.TILING[1],
-             num_warps: int = 4, stages: int = persistent.TILING[2],
-             ahead: int = persistent.TILING[3], per_sm: int = 1) -> Plan:
+def plan_for(d: int, f: int, programs: int = 128, num_warps: int = 4, per_sm: int = 1,
+             **tiling) -> Plan:
   """Splits that give each GEMM phase one item a program where the widths allow (wam-5b's
   1024 / 4096 at 128 programs, 64 columns: 16 tiles x 8 splits, 128 x 1 (up is unsplit,
-  its GELU needs whole sums: 32 columns), 16 x 8)."""
-  tiling = functools.partial(persistent.tiling, programs=programs, block_n=block_n,
-                             block_k=block_k, stages=stages, ahead=ahead)
-  return Plan(programs, tiling(d, d), tiling(f, d, split=False), tiling(d, f), num_warps,
-              per_sm)
+  its GELU needs whole sums: 32 columns), 16 x 8). `tiling`: `persistent.tiler`'s."""
+  t = persistent.tiler(programs, **tiling)
+  return Plan(programs, t(d, d), t(f, d, split=False), t(d, f), num_warps=num_warps,
+              per_sm=per_sm)
 
 
 @jax.tree_util.register_dataclass
@@ -169,11 +162,7 @@ def tail(x_MD, c, w: Weights, e0_M6D, eps: float, plan: Plan | None = None, *,
   outputs.update(p1=s((plan.cross_o.splits, m, d), jnp.float32), x2=s((m, d), jnp.float32),
                  h2=s((m, d), dtype), f=s((m, f), dtype),
                  p4=s((plan.down.splits, m, d), jnp.float32), out=s((m, d), jnp.float32))
-  outs, timeouts = persistent.call(_phases(plan, eps, merge), inputs, outputs,
-                                   programs=plan.programs, per_sm=plan.per_sm,
-                                   num_warps=plan.num_warps,
-                                   num_stages=persistent.num_stages(
-                                       plan.cross_o, plan.up, plan.down),
+  outs, timeouts = persistent.call(_phases(plan, eps, merge), inputs, outputs, plan,
                                    name="action_tail", fused=fused, interpret=interpret)
   return outs["out"], timeouts
 

@@ -86,16 +86,11 @@ STACK_KEEP = ("*/qkv/bias", "*/norm_qk/scale")
 # XLA copies each stacked matrix out before its GEMM (H200, session 32: 180 `memcpy128` an
 # Euler step, `plan` 38.1 ms against 29.3 with the matrices whole).
 MATRICES = ("*/kernel",)
-# With `action_tail_kernel` (`action_middle_kernel`), that kernel's vectors stay whole too: a
-# slice of a stack handed to a Pallas call is a copy kernel of its own (deviceless: 3 a
-# layer and step for the tail).
-TAIL_KEEP = ("blocks/*/action/cross_attn/o/bias", "blocks/*/action/ffn/fc1/bias",
-             "blocks/*/action/ffn/fc2/bias", "blocks/*/action/modulation")
-MIDDLE_KEEP = ("blocks/*/action/self_attn/o/bias", "blocks/*/action/norm3/*",
-               "blocks/*/action/cross_attn/q/bias", "blocks/*/action/cross_attn/norm_q/scale")
-# ...unless `serving.prepare` packed them into one buffer a layer (`DiTBlock.pack_vectors`):
-# then only that stays whole (30 buffers instead of 270), and the originals, read by XLA
-# alone, are stacked.
+# With the action layer's persistent kernels on, their vectors are one buffer a layer
+# (`serving.prepare` -> `DiTBlock.pack_vectors`), which stays whole: a slice of a stack
+# handed to a Pallas call is a copy kernel of its own (deviceless: 3 a layer and step for
+# the tail's vectors, when each was a leaf of its own; kept whole they were 270 buffers).
+# The originals, read by XLA alone, are stacked.
 KERNEL_KEEP = ("blocks/*/action/kernel_vectors",)
 PACKINGS = ("vectors", "none", "layers", "stack", "small", "norms")
 DEFAULT_PACKING = "vectors"
@@ -155,11 +150,7 @@ class Planner:
       names = _names(params)
       patterns = tuple(pack_keep) + {"norms": ("*/bias",), "vectors": STACK_KEEP + MATRICES,
                                      "layers": STACK_KEEP + MATRICES}.get(pack_weights, ())
-      if any(fnmatch.fnmatchcase(name, KERNEL_KEEP[0]) for name in names):
-        patterns += KERNEL_KEEP
-      else:
-        patterns += (TAIL_KEEP if model.config.action_tail_kernel else ()) + (
-            MIDDLE_KEEP if model.config.action_middle_kernel else ())
+      patterns += KERNEL_KEEP
       keep = [any(fnmatch.fnmatchcase(name, p) for p in patterns) for name in names]
       groups = [_layer(name) for name in names] if pack_weights == "layers" else None
       self.packing = packing = (

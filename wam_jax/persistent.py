@@ -99,9 +99,27 @@ def tiling(n: int, k: int, programs: int, block_n: int = 32, block_k: int = 128,
   return Tiling(n, k, bn, bk, splits, stages, ahead)
 
 
-def num_stages(*tilings: Tiling) -> int:
-  """The kernel's Triton `num_stages`: one setting for all its loops."""
-  return max(t.stages for t in tilings)
+def tiler(programs: int, block_n: int = TILING[0], block_k: int = TILING[1],
+          stages: int = TILING[2], ahead: int = TILING[3]):
+  """`tiling(n, k, split=...)` with a kernel plan's options bound (defaults: `TILING`)."""
+  return functools.partial(tiling, programs=programs, block_n=block_n, block_k=block_k,
+                           stages=stages, ahead=ahead)
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+  """A kernel's grid: `programs`, its warps, and how many programs an SM may hold (all must
+  be resident: `call`). A kernel's plan adds its GEMM phases' `Tiling`s as fields."""
+
+  programs: int
+  num_warps: int = dataclasses.field(default=4, kw_only=True)
+  per_sm: int = dataclasses.field(default=1, kw_only=True)
+
+  @property
+  def num_stages(self) -> int:
+    """The kernel's Triton `num_stages`: one setting for all its loops."""
+    return max(t.stages for t in (getattr(self, f.name) for f in dataclasses.fields(self))
+               if isinstance(t, Tiling))
 
 
 def items(count: int, programs: int) -> list[tuple[jax.Array, jax.Array]]:
@@ -404,17 +422,18 @@ def _phase_kernel(*refs, phase, inputs, views, outputs):
 
 
 def call(phases: list[Phase], inputs: Mapping[str, jax.Array | Packed],
-         outputs: Mapping[str, jax.ShapeDtypeStruct], *, programs: int, num_warps: int,
-         name: str, num_stages: int = 1, per_sm: int = 1, fused: bool = True,
-         interpret: bool = False):
-  """Run `phases` over `inputs`, writing `outputs` (scratch among them): (outputs by name,
-  barrier timeouts summed over the programs: 0; always 0 unfused). `per_sm` > 1 lets
-  programs exceed the SMs, trusting each SM to hold that many at once (its shared memory
-  and registers must allow it; if not, the barriers time out and say so)."""
+         outputs: Mapping[str, jax.ShapeDtypeStruct], plan: Plan, *, name: str,
+         fused: bool = True, interpret: bool = False):
+  """Run `phases` over `inputs` on `plan`'s grid, writing `outputs` (scratch among them):
+  (outputs by name, barrier timeouts summed over the programs: 0; always 0 unfused).
+  `plan.per_sm` > 1 lets programs exceed the SMs, trusting each SM to hold that many at
+  once (its shared memory and registers must allow it; if not, the barriers time out and
+  say so)."""
+  programs, per_sm = plan.programs, plan.per_sm
   inputs, views = _packed_inputs(inputs)
   in_names, out_names = tuple(inputs), tuple(outputs)
   shapes = list(outputs.values())
-  params = plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages)
+  params = plgpu.CompilerParams(num_warps=plan.num_warps, num_stages=plan.num_stages)
   if fused:
     if interpret:
       raise ValueError(f"{name}: the fused kernel's spin barriers cannot run interpreted "
