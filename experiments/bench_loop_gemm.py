@@ -29,7 +29,12 @@ off), "norms" (no GEMM: 12 RMSNorm kernels a layer, the cost of one small kernel
 body's graph), and Pallas `row_gemm.linear_gemm` as "pallas:key=value,...": bn (block_n), bk
 (block_k), w (warps), st (stages), t (1: [N, I] weights), progs (programs a GEMM at least:
 the input width is split until N / bn x splits reaches it), only (a bit mask over `SHAPES`:
-the GEMMs that run as the variant, bit 0 q|k|v; XLA runs the others).
+the GEMMs that run as the variant, bit 0 q|k|v; XLA runs the others). With activations
+transposed ([width, rows], the layer kept so end to end): "xla_tx" (XLA's GEMMs on them)
+and Mosaic GPU `tma_gemm.linear_t` as "tma:key=value,...": tk (tile_k), st (TMA copies in
+flight per CTA), progs (CTAs a GEMM at least: K is split until N / 64 x splits reaches it),
+only (as above; "xla_tx" runs the others), ffn (1: up and down as one `tma_ffn` kernel, the
+hidden layer linear as here, both weights in flight from its start).
 """
 
 from __future__ import annotations
@@ -43,7 +48,7 @@ import numpy as np
 import tyro
 
 from experiments import benchlog
-from wam_jax import row_gemm
+from wam_jax import row_gemm, tma_ffn, tma_gemm
 
 # (name, input width, output width) of the action expert's GEMMs at `wam-5b`, in order.
 SHAPES = (("qkv", 1024, 9216), ("o", 3072, 1024), ("cross_q", 1024, 1024),
@@ -71,11 +76,13 @@ class Args:
 def parse(variant: str) -> tuple[str, dict]:
   """"pallas:bn=32,t=1" -> ("pallas", {"bn": 32, "t": 1})."""
   impl, _, rest = variant.partition(":")
-  if impl not in ("xla", "xla_t", "xla_x", "cublas", "cublas_t", "pallas", "norms"):
+  known = {"pallas": {"bn", "bk", "w", "st", "t", "progs", "only"},
+           "tma": {"tk", "st", "progs", "only", "ffn"}}
+  if impl not in ("xla", "xla_t", "xla_x", "xla_tx", "cublas", "cublas_t", "norms", *known):
     raise ValueError(f"variant {variant!r}: unknown implementation {impl!r}")
   opts = {k: int(v) for k, v in (kv.split("=") for kv in rest.split(",") if kv)}
-  unknown = set(opts) - {"bn", "bk", "w", "st", "t", "progs", "only"}
-  if unknown or (opts and impl != "pallas"):
+  unknown = set(opts) - known.get(impl, set())
+  if unknown:
     raise ValueError(f"variant {variant!r}: options {sorted(unknown or opts)} not understood")
   return impl, opts
 
@@ -84,8 +91,25 @@ def transposed(impl: str, opts: dict) -> bool:
   return impl.endswith("_t") or bool(opts.get("t", 0))
 
 
+def acts_transposed(impl: str) -> bool:
+  """Activations as [width, rows] (the TMA kernel's layout)."""
+  return impl in ("xla_tx", "tma")
+
+
 def gemm(impl: str, opts: dict, interpret: bool = False):
-  """y = x @ W + b in bf16 (fp32 accumulation), W as `transposed` says."""
+  """y = x @ W + b in bf16 (fp32 accumulation), W as `transposed` says; yT = (x @ W + b)^T
+  from xT for `acts_transposed` variants."""
+  if impl == "xla_tx":
+    dims = (((0,), (0,)), ((), ()))
+    return lambda xT, w, b: (jax.lax.dot_general(w, xT, dims, preferred_element_type=jnp.float32)
+                             + b[:, None]).astype(jnp.bfloat16)
+  if impl == "tma":
+    def run_tma(xT, w, b):
+      (k, n), tk = w.shape, opts.get("tk", 128)
+      tiling = tma_gemm.TmaTiling(tile_k=tk, steps=opts.get("st", 4),
+                                  splits=tma_gemm.splits_for(k, n, tk, opts.get("progs", 128)))
+      return tma_gemm.linear_t(xT, w, b, tiling)
+    return run_tma
   if impl != "pallas":
     dims = (((1,), (1,)), ((), ())) if transposed(impl, opts) else (((1,), (0,)), ((), ()))
     return lambda x, w, b: (jax.lax.dot_general(x, w, dims, preferred_element_type=jnp.float32)
@@ -101,15 +125,18 @@ def gemm(impl: str, opts: dict, interpret: bool = False):
   return run
 
 
-def layer_pass(fns, x_MI, weights):
+def layer_pass(fns, x_MI, weights, acts_t: bool = False, tma: bool = False, ffn=None):
   """The loop's order (`fns`: a GEMM per `SHAPES` entry): each GEMM reads the one before
-  (o the q columns of q|k|v)."""
+  (o the q columns of q|k|v: its first rows if `acts_t`); `ffn` (x, W1, b1, W2, b2), if
+  given, replaces the last two."""
   qkv, o, cross_q, cross_o, up, down = fns
   for w_qkv, b_qkv, w_o, b_o, w_cq, b_cq, w_co, b_co, w_up, b_up, w_down, b_down in weights:
     y = qkv(x_MI, w_qkv, b_qkv)
-    y = o(y[:, :y.shape[1] // 3], w_o, b_o)
+    # (the TMA kernel reads the first rows itself: no slice copy)
+    y = o(y if tma else y[:y.shape[0] // 3] if acts_t else y[:, :y.shape[1] // 3], w_o, b_o)
     y = cross_o(cross_q(y, w_cq, b_cq), w_co, b_co)
-    x_MI = down(up(y, w_up, b_up), w_down, b_down)
+    x_MI = (ffn(y, w_up, b_up, w_down, b_down) if ffn else
+            down(up(y, w_up, b_up), w_down, b_down))
   return x_MI
 
 
@@ -147,13 +174,19 @@ def run_variant(a: Args, variant: str, x, weights, options) -> tuple[float, np.n
   impl, opts = parse(variant)
   # `only`: a bit mask over SHAPES of the GEMMs the variant runs; XLA's runs the rest.
   only = opts.get("only", (1 << len(SHAPES)) - 1)
-  rest = gemm("xla_t" if transposed(impl, opts) else "xla", {})  # the weights' layout
+  acts_t = acts_transposed(impl)
+  # The others in the weights' and activations' layout.
+  rest = gemm("xla_tx" if acts_t else "xla_t" if transposed(impl, opts) else "xla", {})
   fns = [gemm(impl, opts, a.interpret) if only >> g & 1 else rest for g in range(len(SHAPES))]
+  ffn = (lambda *args: tma_ffn.ffn_t(*args, tile_k=opts.get("tk", 128), gelu=False)
+         ) if opts.get("ffn") else None
   one = (lambda x, w: norms_pass(x, w)) if impl == "norms" else (
-      lambda x, w: layer_pass(fns, x, w))
+      lambda x, w: layer_pass(fns, x, w, acts_t, impl == "tma" and only >> 1 & 1, ffn))
   looped = lambda x, w, steps: jax.lax.fori_loop(0, steps, lambda _, x: one(x, w), x)
+  x = x.T.copy() if acts_t else x
   compiled = jax.jit(looped, compiler_options=options).lower(x, weights, 1).compile()
   one_pass = np.asarray(compiled(x, weights, 1), np.float32)
+  one_pass = one_pass.T if acts_t else one_pass
   return pass_seconds(lambda steps: compiled(x, weights, steps), a.steps, a.calls), one_pass
 
 

@@ -121,10 +121,10 @@ def test_loop_gemm_bench_agrees_across_layouts_and_kernels():
   refused by name."""
   rows = bench_loop_gemm.main(bench_loop_gemm.Args(
       variants=("xla", "xla_t", "pallas:bn=16,bk=64,st=3,progs=32",
-                "pallas:bn=16,bk=64,t=1,only=1", "norms"),
+                "pallas:bn=16,bk=64,t=1,only=1", "norms", "xla_tx"),
       layers=2, scale=16, steps=(1, 2), calls=1, interpret=True))
   assert [r["variant"] for r in rows][0] == "xla" and "error" not in str(rows)
-  for r in rows[1:4]:
+  for r in rows[1:4] + rows[5:]:  # xla_tx: the chain on transposed activations
     assert r["out_max"] > 1.0 and r["max_dev_vs_first"] <= 0.05 * r["out_max"], r
   assert rows[0]["layer_mb"] == round(sum(2 * i * n + 4 * n for _, i, n in
                                           bench_loop_gemm.shapes(16)) / 1e6, 1)
@@ -134,6 +134,9 @@ def test_loop_gemm_bench_agrees_across_layouts_and_kernels():
     bench_loop_gemm.parse("triton:bn=16")
   with pytest.raises(ValueError, match="not understood"):
     bench_loop_gemm.parse("xla:bn=16")
+  assert bench_loop_gemm.parse("tma:tk=64,st=8,ffn=1") == ("tma", {"tk": 64, "st": 8, "ffn": 1})
+  with pytest.raises(ValueError, match="not understood"):
+    bench_loop_gemm.parse("tma:bn=16")
 
 
 @pytest.mark.parametrize("kernel", ["tail", "middle", "head"])
