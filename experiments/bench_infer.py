@@ -71,7 +71,7 @@ def pct(xs, q):
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
                 "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits", "max_block",
                 "merge", "own", "fused", "gelu", "norm", "gemm", "gblocks", "rsplits", "tail",
-                "middle", "head", "ktiling", "kprograms", "xla_*")
+                "middle", "head", "ktiling", "kprograms", "ffn", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -130,6 +130,8 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
     elif key == "ktiling":  # the persistent kernels' GEMM phases: "block_n,block_k,stages"
       tiling = tuple(int(v) for v in value.split(","))  # [,ahead] (0 if not given)
       overrides["action_kernel_tiling"] = tiling + (0,) * (len(tiling) == 3)
+    elif key == "ffn":  # 1: the loop's FFN as one Mosaic GPU (TMA) kernel (`tma_ffn`)
+      overrides["action_ffn_kernel"] = bool(int(value))
     elif key == "kprograms":  # their grid: "programs[,per_sm]"
       programs, *per_sm = (int(v) for v in value.split(","))
       overrides["action_tail_programs"] = programs

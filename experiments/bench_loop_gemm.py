@@ -34,7 +34,8 @@ transposed ([width, rows], the layer kept so end to end): "xla_tx" (XLA's GEMMs 
 and Mosaic GPU `tma_gemm.linear_t` as "tma:key=value,...": tk (tile_k), st (TMA copies in
 flight per CTA), progs (CTAs a GEMM at least: K is split until N / 64 x splits reaches it),
 only (as above; "xla_tx" runs the others), ffn (1: up and down as one `tma_ffn` kernel, the
-hidden layer linear as here, both weights in flight from its start).
+hidden layer linear as here, both weights in flight from its start), bar (with ffn: that
+many empty grid barriers more in it; the time over bar=0, over 30 x bar, is one barrier).
 """
 
 from __future__ import annotations
@@ -77,7 +78,7 @@ def parse(variant: str) -> tuple[str, dict]:
   """"pallas:bn=32,t=1" -> ("pallas", {"bn": 32, "t": 1})."""
   impl, _, rest = variant.partition(":")
   known = {"pallas": {"bn", "bk", "w", "st", "t", "progs", "only"},
-           "tma": {"tk", "st", "progs", "only", "ffn"}}
+           "tma": {"tk", "st", "progs", "only", "ffn", "bar"}}
   if impl not in ("xla", "xla_t", "xla_x", "xla_tx", "cublas", "cublas_t", "norms", *known):
     raise ValueError(f"variant {variant!r}: unknown implementation {impl!r}")
   opts = {k: int(v) for k, v in (kv.split("=") for kv in rest.split(",") if kv)}
@@ -178,7 +179,8 @@ def run_variant(a: Args, variant: str, x, weights, options) -> tuple[float, np.n
   # The others in the weights' and activations' layout.
   rest = gemm("xla_tx" if acts_t else "xla_t" if transposed(impl, opts) else "xla", {})
   fns = [gemm(impl, opts, a.interpret) if only >> g & 1 else rest for g in range(len(SHAPES))]
-  ffn = (lambda *args: tma_ffn.ffn_t(*args, tile_k=opts.get("tk", 128), gelu=False)
+  ffn = (lambda *args: tma_ffn.ffn_t(*args, tile_k=opts.get("tk", 128), gelu=False,
+                                     extra_barriers=opts.get("bar", 0))
          ) if opts.get("ffn") else None
   one = (lambda x, w: norms_pass(x, w)) if impl == "norms" else (
       lambda x, w: layer_pass(fns, x, w, acts_t, impl == "tma" and only >> 1 & 1, ffn))

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 
 from wam_jax import layers, tma_ffn, tma_gemm
 
@@ -58,6 +59,10 @@ def test_splits_reach_the_ctas_within_tile_k(k, n, tile_k, want):
 
 def test_ffn_plan_and_reference():
   assert tma_ffn.plan(1024, 4096, 1024, 128, 128) == (2, 8)
+  # wam-5b's action FFN: 128 CTAs of 220 KB at batch 1; batch 2 (64 rows) fits no grid.
+  assert tma_ffn.fit(32, 1024, 4096, 1024) == (128, 128)
+  assert tma_ffn.smem_bytes(32, 1024, 4096, 1024, 128) == 225_536
+  assert tma_ffn.fit(64, 1024, 4096, 1024) is None and tma_ffn.fit(16, 1024, 4096, 1024) is None
   with pytest.raises(ValueError, match="down GEMM of width 4096"):
     tma_ffn.plan(2048, 4096, 1024, 128, 1024)
   with pytest.raises(ValueError, match="up GEMM"):
@@ -93,10 +98,33 @@ def test_kernels_lower_for_an_h100_without_a_device():
                   S((3072, 1024)), S((1024,), jnp.float32)))
       print(count(lambda x, w, b: tma_gemm.linear_t(x, w, b), S((1024, 32)),
                   S((1024, 9216)), S((9216,), jnp.float32)))
-      print(count(tma_ffn.ffn_t, S((1024, 32)), S((1024, 4096)), S((4096,), jnp.float32),
-                  S((4096, 1024)), S((1024,), jnp.float32)))
+      print(count(lambda *a: tma_ffn.ffn_t(*a, extra_barriers=1), S((1024, 32)),
+                  S((1024, 4096)), S((4096,), jnp.float32), S((4096, 1024)),
+                  S((1024,), jnp.float32)))
   """)
   out = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True,
                        text=True, timeout=540, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
   split, whole, ffn = (eval(line) for line in out.stdout.strip().splitlines()[-3:])
   assert split == (1, 1) and whole == (1, 0) and ffn[0] == 1
+
+
+def test_action_velocity_with_the_ffn_kernel_equals_xla():
+  """`action_ffn_kernel` in both layouts: the tiny bf16 expert's FFN fits the kernel (2
+  CTAs, tile_k 64; off CUDA its jnp reference runs, the dispatch and weights as on the
+  GPU) and the velocity equals XLA's composition to bf16 rounding; the served Planner keeps
+  the up-projection's bias whole."""
+  from test_residual_norm import _model, velocity_in_both_layouts
+  from wam_jax import configs, inference
+  model = _model("bfloat16", "pallas")
+  cfg = model.config
+  assert tma_ffn.fit(2 * cfg.action_horizon, cfg.action_dim, cfg.action_ffn_dim,
+                     cfg.action_dim) == (2, 64)
+  served = velocity_in_both_layouts(model, 2e-2, action_ffn_kernel=True)
+  planner = inference.Planner(served, num_steps=1)
+  names = inference._names(nnx.split(served)[1])
+  kept = {n for n, slot in zip(names, planner.packing.slots)
+          if slot.index is None and slot.offset is None}
+  biases = {n for n in names if n.endswith("action/ffn/fc1/bias")}
+  assert biases and biases <= kept
+  with pytest.raises(ValueError, match="action_ffn_kernel"):
+    configs.get("tiny", action_ffn_kernel=True, action_gemm_kernel=("ffn_up",))

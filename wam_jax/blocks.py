@@ -22,7 +22,8 @@ import jax.numpy as jnp
 from flax import nnx
 
 from wam_jax import (action_head, action_middle, action_tail, attention, axes,
-                     decode_attention, layers, persistent, residual_norm, rope, row_gemm)
+                     decode_attention, layers, persistent, residual_norm, rope, row_gemm,
+                     tma_ffn)
 from wam_jax.configs import ModelConfig
 
 ACT = (axes.BATCH, axes.SEQ, axes.EMBED)
@@ -230,17 +231,40 @@ class DiTBlock(nnx.Module):
                                  vec("cross_attn/norm_q/scale"), vec("modulation"))
 
   def finish(self, x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_len, implementation=None,
-             decode=None, gemms: Mapping[str, layers.Gemm] | None = None):
+             decode=None, gemms: Mapping[str, layers.Gemm] | None = None,
+             ffn_kernel: bool = False):
     """Everything after the self-attention core: o-proj, cross-attention, FFN (`decode`: the
-    Pallas cross-attention's kernel settings; `gemms`: other GEMMs by `ACTION_GEMMS` name)."""
+    Pallas cross-attention's kernel settings; `gemms`: other GEMMs by `ACTION_GEMMS` name;
+    `ffn_kernel`: the FFN as one Mosaic GPU kernel, `tma_ffn`)."""
     g = (gemms or {}).get
     x, c = self.attend_context(x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_len, implementation,
                                decode, gemms)
     x = x + self.cross_attn.out(c, g("cross_o")).astype(jnp.float32)
-    h = self.ffn.fc1(layers.adaln(x, mod[3], mod[4], self.eps), g("ffn_up"))
+    h = layers.adaln(x, mod[3], mod[4], self.eps)
+    if ffn_kernel and (y := self.ffn_kernel(h)) is not None:
+      return axes.constrain(x + layers.gate(y, mod[5]), ACT)
+    h = self.ffn.fc1(h, g("ffn_up"))
     h = axes.constrain(layers.gelu_tanh(h), (axes.BATCH, axes.SEQ, axes.MLP))
     x = x + layers.gate(self.ffn.fc2(h, g("ffn_down")), mod[5])
     return axes.constrain(x, ACT)
+
+  def ffn_kernel(self, h_BLD) -> jax.Array | None:
+    """The FFN of a decode step's rows as `tma_ffn.ffn` on CUDA (its jnp reference
+    elsewhere), in bf16 as `Linear` computes, or None where the kernel cannot take it
+    (weights not bf16, or widths that do not fit its tiles)."""
+    b, l, d = h_BLD.shape
+    fc1, fc2 = self.ffn.fc1, self.ffn.fc2
+    f = fc1.kernel.shape[1]
+    fit = tma_ffn.fit(b * l, d, f, fc2.kernel.shape[1])
+    if fit is None or fc1.kernel.dtype != jnp.bfloat16 or fc2.kernel.dtype != jnp.bfloat16:
+      return None
+    ctas, tile_k = fit
+    args = (h_BLD.reshape(b * l, d).astype(jnp.bfloat16), fc1.kernel[...], _bias(fc1, f),
+            fc2.kernel[...], _bias(fc2, d))
+    y = jax.lax.platform_dependent(
+        cuda=lambda: tma_ffn.ffn(*args, ctas=ctas, tile_k=tile_k),
+        default=lambda: tma_ffn.reference(*args))
+    return y.reshape(b, l, -1)
 
 
 class MoTBlock(nnx.Module):
@@ -325,7 +349,7 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
   impl = cfg.action_attention_impl or cfg.attention_impl
   if not cfg.action_tail_kernel:
     x_a = block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
-                       cfg.decode_kernel(1), gemms)
+                       cfg.decode_kernel(1), gemms, cfg.action_ffn_kernel)
     return x_a, slots_kv
   # The Pallas attentions' key splits come unmerged: the kernels after them merge them.
   cross = dict(cfg.decode_kernel(1), partials=True)

@@ -126,6 +126,11 @@ class ModelConfig:
   # a loop over block_k chunks through shared memory (cp.async), with that many loads in
   # flight, after `ahead` chunks loaded early into registers.
   action_kernel_tiling: tuple[int, int, int, int] = (64, 128, 4, 0)  # = persistent.TILING
+  # The action loop's FFN (up, GELU, down) as one Mosaic GPU kernel, both weights streamed
+  # by TMA from its start (`wam_jax.tma_ffn`; XLA's math off CUDA and where the widths do
+  # not fit its tiles). Deviceless: 583 kernels an Euler step instead of 612. Session 38
+  # (H200): right, but slower until its grid barriers were rebuilt (untimed since).
+  action_ffn_kernel: bool = False
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
@@ -184,6 +189,12 @@ class ModelConfig:
     if self.action_head_kernel and (self.action_norm_kernel or "qkv" in self.action_gemm_kernel):
       raise ValueError(f"{self.name}: action_head_kernel runs the q|k|v GEMM and its norms "
                        "itself (not with action_norm_kernel or its action_gemm_kernel)")
+    ffn_gemms = {"ffn_up", "ffn_down"} & set(self.action_gemm_kernel)
+    if self.action_ffn_kernel and (self.action_tail_kernel or self.action_fused_residual
+                                   or ffn_gemms):
+      raise ValueError(f"{self.name}: action_ffn_kernel runs the FFN's GEMMs itself (not "
+                       "with action_tail_kernel, action_fused_residual or their "
+                       "action_gemm_kernel)")
     if self.action_tail_programs < 1 or self.action_tail_per_sm < 1:
       raise ValueError(f"{self.name}: action_tail_programs={self.action_tail_programs}, "
                        f"action_tail_per_sm={self.action_tail_per_sm}: each >= 1")

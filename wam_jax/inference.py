@@ -92,6 +92,9 @@ MATRICES = ("*/kernel",)
 # the tail's vectors, when each was a leaf of its own; kept whole they were 270 buffers).
 # The originals, read by XLA alone, are stacked.
 KERNEL_KEEP = ("blocks/*/action/kernel_vectors",)
+# With `action_ffn_kernel` (`tma_ffn`), the FFN up-projection's bias stays whole too: the
+# Mosaic kernel reads it (a stacked slice would be a copy kernel a layer and step).
+FFN_KERNEL_KEEP = ("blocks/*/action/ffn/fc1/bias",)
 PACKINGS = ("vectors", "none", "layers", "stack", "small", "norms")
 DEFAULT_PACKING = "vectors"
 
@@ -150,7 +153,7 @@ class Planner:
       names = _names(params)
       patterns = tuple(pack_keep) + {"norms": ("*/bias",), "vectors": STACK_KEEP + MATRICES,
                                      "layers": STACK_KEEP + MATRICES}.get(pack_weights, ())
-      patterns += KERNEL_KEEP
+      patterns += KERNEL_KEEP + (FFN_KERNEL_KEEP if model.config.action_ffn_kernel else ())
       keep = [any(fnmatch.fnmatchcase(name, p) for p in patterns) for name in names]
       groups = [_layer(name) for name in names] if pack_weights == "layers" else None
       self.packing = packing = (

@@ -18,6 +18,12 @@ K may be split (`splits`) for parallelism (e.g. the FFN down-projection's 1024 o
 and adds the bias in one XLA fusion, as XLA's own split-K GEMMs do. Unsplit, the bias is
 added in the kernel's epilogue and yT is written in the output dtype.
 
+Measured (session 38, H200s, `bench_loop_gemm`: the loop's six GEMMs over 30 cold layers):
+tile_k 64 with 8 copies in flight 36.2 and 39.6 us a layer in two processes, 128 x 4 36.7,
+more or larger copies 39.3-41.8; XLA's in the same processes 37.6-39.6 and 38.4 (the spread
+between processes is 2-4 us). So one GEMM a kernel streams as XLA's do, and each kernel's
+fixed cost stays: what `tma_ffn` is for.
+
 Letters: M rows (tokens), K input width, N output width, S splits.
 """
 
