@@ -84,7 +84,7 @@ def parse(variant: str) -> tuple[str, dict]:
   opts = {k: int(v) for k, v in (kv.split("=") for kv in rest.split(",") if kv)}
   unknown = set(opts) - known.get(impl, set())
   if unknown:
-    raise ValueError(f"variant {variant!r}: options {sorted(unknown or opts)} not understood")
+    raise ValueError(f"variant {variant!r}: options {sorted(unknown)} not understood")
   return impl, opts
 
 
@@ -126,15 +126,15 @@ def gemm(impl: str, opts: dict, interpret: bool = False):
   return run
 
 
-def layer_pass(fns, x_MI, weights, acts_t: bool = False, tma: bool = False, ffn=None):
+def layer_pass(fns, x_MI, weights, acts_t: bool = False, o_whole: bool = False, ffn=None):
   """The loop's order (`fns`: a GEMM per `SHAPES` entry): each GEMM reads the one before
-  (o the q columns of q|k|v: its first rows if `acts_t`); `ffn` (x, W1, b1, W2, b2), if
+  (o the q columns of q|k|v: its first rows if `acts_t`, all of it if `o_whole`, the TMA
+  kernel reading the first rows itself: no slice copy); `ffn` (x, W1, b1, W2, b2), if
   given, replaces the last two."""
   qkv, o, cross_q, cross_o, up, down = fns
   for w_qkv, b_qkv, w_o, b_o, w_cq, b_cq, w_co, b_co, w_up, b_up, w_down, b_down in weights:
     y = qkv(x_MI, w_qkv, b_qkv)
-    # (the TMA kernel reads the first rows itself: no slice copy)
-    y = o(y if tma else y[:y.shape[0] // 3] if acts_t else y[:, :y.shape[1] // 3], w_o, b_o)
+    y = o(y if o_whole else y[:y.shape[0] // 3] if acts_t else y[:, :y.shape[1] // 3], w_o, b_o)
     y = cross_o(cross_q(y, w_cq, b_cq), w_co, b_co)
     x_MI = (ffn(y, w_up, b_up, w_down, b_down) if ffn else
             down(up(y, w_up, b_up), w_down, b_down))

@@ -54,7 +54,8 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # kernel). Session 38 (H200, 630 buffers): `K` 33.85 against `P` 30.54, every kernel still
 # behind XLA's (tail 23.0 against 18.9 us, middle 18.2 / 14.8, head 20.2 / 17.0, best of
 # ten settings each): so the Triton kernels' bench is off by default (KERNELS="tail middle
-# head" runs it) and the default is `P` alone, after the TMA bench. `bench_dispatch` (DISPATCH=1, on by
+# head" runs it) and the defaults are `P ffn=1` (the FFN as one Mosaic kernel, `tma_ffn`)
+# and `P`, after the TMA bench (a short call: BENCH_ARGS="--plan_only" DISPATCH=0). `bench_dispatch` (DISPATCH=1, on by
 # default) times a no-op handed all 1,299 buffers against one handed 100 (its first row).
 # XLA's exhaustive Triton tiling search (`xla_gpu_exhaustive_tiling_search=true`) needs a
 # call of its own: after other variants its compile took as long as theirs (30 s) and it
@@ -62,7 +63,7 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # alone (session 33, H200) its process did not finish within 330 s: no serving option.
 if (( $# == 0 )); then
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P"
+  set -- "$P ffn=1" "$P"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations

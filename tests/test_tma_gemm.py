@@ -82,7 +82,8 @@ def test_ffn_plan_and_reference():
 @pytest.mark.timeout(600)
 def test_kernels_lower_for_an_h100_without_a_device():
   """Mosaic GPU lowers and XLA:GPU compiles both kernels at the loop's shapes for an H100
-  target on this CPU: one Mosaic custom call each, the split sums as XLA fusions."""
+  target on this CPU: one Mosaic custom call each, the split sums as XLA fusions, no cast
+  kernel for a bf16 bias."""
   pytest.importorskip("jax_plugins.xla_cuda12", reason="deviceless lowering needs jax-cuda12-plugin")
   script = textwrap.dedent("""
       import jax, jax.numpy as jnp
@@ -97,7 +98,7 @@ def test_kernels_lower_for_an_h100_without_a_device():
       print(count(lambda x, w, b: tma_gemm.linear_t(x, w, b, t), S((3072, 32)),
                   S((3072, 1024)), S((1024,), jnp.float32)))
       print(count(lambda x, w, b: tma_gemm.linear_t(x, w, b), S((1024, 32)),
-                  S((1024, 9216)), S((9216,), jnp.float32)))
+                  S((1024, 9216)), S((9216,))))  # a bf16 bias, read as stored
       print(count(lambda *a: tma_ffn.ffn_t(*a, extra_barriers=1), S((1024, 32)),
                   S((1024, 4096)), S((4096,), jnp.float32), S((4096, 1024)),
                   S((1024,), jnp.float32)))

@@ -118,17 +118,19 @@ def gemm_t(xT_KM: jax.Array, w_KN: jax.Array, bias_N: jax.Array | None,
     else:
       plgpu.barrier_wait(b_bar)
       bias = plgpu.load(b_smem, (), layout=plgpu.Layout.WGMMA.reduce(1))  # the acc's rows
+      bias = bias.astype(jnp.float32)
       o_smem[...] = (acc + lax.broadcast_in_dim(bias, acc.shape, [0])).astype(out_dtype)
     plgpu.commit_smem()
     plgpu.copy_smem_to_gmem(o_smem, o_gmem.at[s_idx, n_slice] if split else o_gmem.at[n_slice])
     plgpu.wait_smem_to_gmem(0)
 
   out_shape = (tiling.splits, n, m) if split else (n, m)
-  bias = jnp.zeros((n,), jnp.float32) if bias_N is None else bias_N.astype(jnp.float32)
+  # As stored (a cast outside would be a kernel a call; the split kernel does not read it).
+  bias = jnp.zeros((n,), jnp.float32) if bias_N is None else bias_N
   return plgpu.kernel(
       body,
       out_type=jax.ShapeDtypeStruct(out_shape, out_dtype),
-      scratch_types=[plgpu.SMEM((TILE_N, m), out_dtype), plgpu.SMEM((TILE_N,), jnp.float32),
+      scratch_types=[plgpu.SMEM((TILE_N, m), out_dtype), plgpu.SMEM((TILE_N,), bias.dtype),
                      plgpu.Barrier(num_arrivals=1)],
       grid=(n // TILE_N, tiling.splits), grid_names=("n", "s"),
       kernel_name="tma_gemm_t",
