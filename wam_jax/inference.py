@@ -92,9 +92,23 @@ MATRICES = ("*/kernel",)
 # the tail's vectors, when each was a leaf of its own; kept whole they were 270 buffers).
 # The originals, read by XLA alone, are stacked.
 KERNEL_KEEP = ("blocks/*/action/kernel_vectors",)
-# With `action_ffn_kernel` (`tma_ffn`), the FFN up-projection's bias stays whole too: the
-# Mosaic kernel reads it (a stacked slice would be a copy kernel a layer and step).
-FFN_KERNEL_KEEP = ("blocks/*/action/ffn/fc1/bias",)
+# The other action-loop kernels' vectors, kept whole while their kernel is on, for the same
+# reason. Deviceless (tiny, H100 target): with them stacked the fused residual's loop had
+# 23 slice copies a step, 120 kernels against the unfused 96.
+_A = "blocks/*/action/"
+FLAG_KEEP = {
+    "action_fused_residual": tuple(_A + n for n in (
+        "modulation", "self_attn/o/bias", "cross_attn/o/bias", "ffn/fc2/bias", "norm3/scale",
+        "norm3/bias")),  # `residual_norm`
+    "action_gelu_kernel": (_A + "ffn/fc1/bias",),  # `row_gemm.gelu`
+    "action_norm_kernel": (_A + "cross_attn/q/bias", _A + "cross_attn/norm_q/scale"),
+    "action_ffn_kernel": (_A + "ffn/fc1/bias",),  # `tma_ffn`
+}
+
+
+def kernel_keep(cfg) -> tuple[str, ...]:
+  """The weight patterns the Planner keeps whole for `cfg`'s kernels."""
+  return KERNEL_KEEP + sum((p for flag, p in FLAG_KEEP.items() if getattr(cfg, flag)), ())
 PACKINGS = ("vectors", "none", "layers", "stack", "small", "norms")
 DEFAULT_PACKING = "vectors"
 
@@ -153,7 +167,7 @@ class Planner:
       names = _names(params)
       patterns = tuple(pack_keep) + {"norms": ("*/bias",), "vectors": STACK_KEEP + MATRICES,
                                      "layers": STACK_KEEP + MATRICES}.get(pack_weights, ())
-      patterns += KERNEL_KEEP + (FFN_KERNEL_KEEP if model.config.action_ffn_kernel else ())
+      patterns += kernel_keep(model.config)
       keep = [any(fnmatch.fnmatchcase(name, p) for p in patterns) for name in names]
       groups = [_layer(name) for name in names] if pack_weights == "layers" else None
       self.packing = packing = (
