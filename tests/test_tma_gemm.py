@@ -102,11 +102,16 @@ def test_kernels_lower_for_an_h100_without_a_device():
       print(count(lambda *a: tma_ffn.ffn_t(*a, extra_barriers=1), S((1024, 32)),
                   S((1024, 4096)), S((4096,), jnp.float32), S((4096, 1024)),
                   S((1024,), jnp.float32)))
+      print(count(tma_ffn.ffn, S((32, 1024)), S((1024, 4096)), S((4096,)), S((4096, 1024)),
+                  S((1024,))))  # the model's rows and bf16 biases
   """)
   out = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True,
                        text=True, timeout=540, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
-  split, whole, ffn = (eval(line) for line in out.stdout.strip().splitlines()[-3:])
-  assert split == (1, 1) and whole == (1, 0) and ffn[0] == 1
+  split, whole, ffn_t, ffn = (eval(line) for line in out.stdout.strip().splitlines()[-4:])
+  assert split == (1, 1) and whole == (1, 0) and ffn_t[0] == 1
+  # The Mosaic call and one fusion (split sum, b2, transpose back to rows); the other
+  # fusion zeroes the semaphores.
+  assert ffn == (1, 2)
 
 
 def test_action_velocity_with_the_ffn_kernel_equals_xla():
