@@ -49,14 +49,14 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # kernels (deviceless: 5 kernels a layer instead of 17). Session 37 timed them against `P`:
 # unpipelined +12.3 ms a `plan` (H200); pipelined GEMM phases (`ktiling`) +6.7 at 32,64,4
 # (H200), +3.0 at 64,128,4, the default (H100; +2.2 without the head), with 269 more
-# buffers than `P`, since cut to 30. So by default `P tail=1 middle=1 head=1`, `P tail=1
-# middle=1` and `P`, traced (`trace_plan.launch` splits the host time before the first
-# kernel). Session 38 (H200, 630 buffers): `K` 33.85 against `P` 30.54, every kernel still
-# behind XLA's (tail 23.0 against 18.9 us, middle 18.2 / 14.8, head 20.2 / 17.0, best of
-# ten settings each): so the Triton kernels' bench is off by default (KERNELS="tail middle
-# head" runs it) and the defaults are `P ffn=1` (the FFN as one Mosaic kernel, `tma_ffn`)
-# and `P`, after the TMA bench (a short call: BENCH_ARGS="--plan_only" DISPATCH=0). `bench_dispatch` (DISPATCH=1, on by
-# default) times a no-op handed all 1,299 buffers against one handed 100 (its first row).
+# buffers than `P`, since cut to 30. Session 38 (H200, 630 buffers): `K` 33.85 against `P`
+# 30.54, every kernel still behind XLA's (tail 23.0 against 18.9 us, middle 18.2 / 14.8,
+# head 20.2 / 17.0, best of ten settings each): so the Triton kernels' bench is off by
+# default (KERNELS="tail middle head" runs it) and the default variants are `P ffn=1` (the
+# FFN as one Mosaic kernel, `tma_ffn`) and `P`, traced (`trace_plan.launch` splits the host
+# time before the first kernel), after the TMA bench (a short call: BENCH_ARGS="--plan_only"
+# DISPATCH=0). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all 1,299
+# buffers against one handed 100 (its first row).
 # XLA's exhaustive Triton tiling search (`xla_gpu_exhaustive_tiling_search=true`) needs a
 # call of its own: after other variants its compile took as long as theirs (30 s) and it
 # timed +0.8 ms, most likely from the in-process autotuning results of the variants before;
@@ -166,7 +166,7 @@ export -f cb_summary cb_log cmd_buffer_log
   --out "$OUT/results.jsonl" ${LOOP_GEMM_ARGS:-}
 # The same chain with Mosaic GPU's TMA kernels (`tma_gemm`, `tma_ffn`; on by default, TMA=0
 # skips it; TMA_S seconds, 280 by default: each variant compiles ~40 s of Mosaic kernels).
-# Session 38 (H200): six TMA GEMMs 36.2-36.7 us a layer against XLA's 37.6-39.6; the FFN as
+# Session 38 (H200): six TMA GEMMs 36.2-39.6 us a layer against XLA's 37.6-39.6; the FFN as
 # one kernel right (max deviation as XLA's) but +75 us, its grid barriers' 128 contending
 # compare-and-swaps (since replaced by one counting CTA and read-only flags: untimed);
 # `bar=4` times a barrier.

@@ -304,7 +304,7 @@ def test_deviceless_gpu_kernel_count_of_the_action_loop(tmp_path):
   assert reductions == layers
   assert row["plan"]["loop0_kernels"] == loop["loop0_kernels"]
   # The fused residual: 3 kernels a layer (the first layer's adaLN stays XLA's), no slice
-  # copies of the Planner's stacked vectors (`inference.FLAG_KEEP`: 23 a step when they were
+  # copies of the Planner's stacked vectors (`blocks.KERNEL_READS`: 23 a step when they were
   # stacked), and one kernel more in all: tiny's fp32 GEMMs take their residual adds as
   # epilogues, and the last layer's pending FFN residual is a fusion of its own (at full
   # width, bf16, the count drops from 552 to 494 a step).

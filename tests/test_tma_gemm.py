@@ -2,6 +2,7 @@
 references on the CPU, and their lowering for an H100 (deviceless: needs jax-cuda12-plugin).
 The kernels' numbers are checked on the GPU by `bench_loop_gemm`'s `tma` rows against XLA."""
 
+import ast
 import os
 import subprocess
 import sys
@@ -107,7 +108,7 @@ def test_kernels_lower_for_an_h100_without_a_device():
   """)
   out = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True,
                        text=True, timeout=540, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
-  split, whole, ffn_t, ffn = (eval(line) for line in out.stdout.strip().splitlines()[-4:])
+  split, whole, ffn_t, ffn = map(ast.literal_eval, out.stdout.strip().splitlines()[-4:])
   assert split == (1, 1) and whole == (1, 0) and ffn_t[0] == 1
   # The Mosaic call and one fusion (split sum, b2, transpose back to rows); the other
   # fusion zeroes the semaphores.

@@ -34,6 +34,16 @@ KERNEL_VECTORS = ("modulation", "self_attn/o/bias", "norm3/scale", "norm3/bias",
                   "cross_attn/q/bias", "cross_attn/norm_q/scale", "cross_attn/o/bias",
                   "ffn/fc1/bias", "ffn/fc2/bias")
 VECTOR_ALIGN = 64  # elements: each packed vector starts 256-byte aligned
+# The vectors the other action-loop kernels read as leaves, by config flag (paths in a
+# `DiTBlock`): handed to a custom call, a slice of the Planner's stacks is a copy kernel of
+# its own, so `inference.Planner` keeps these whole while their kernel is on.
+KERNEL_READS = {
+    "action_fused_residual": ("modulation", "self_attn/o/bias", "cross_attn/o/bias",
+                              "ffn/fc2/bias", "norm3/scale", "norm3/bias"),  # residual_norm
+    "action_gelu_kernel": ("ffn/fc1/bias",),  # row_gemm.gelu
+    "action_norm_kernel": ("cross_attn/q/bias", "cross_attn/norm_q/scale"),  # row_gemm.norm
+    "action_ffn_kernel": ("ffn/fc1/bias",),  # tma_ffn
+}
 
 
 class Attention(nnx.Module):

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from wam_jax import serving
+from wam_jax import blocks, serving
 from wam_jax.model import WorldActionModel
 from wam_jax.weight_pack import WeightPack
 
@@ -92,25 +92,17 @@ MATRICES = ("*/kernel",)
 # the tail's vectors, when each was a leaf of its own; kept whole they were 270 buffers).
 # The originals, read by XLA alone, are stacked.
 KERNEL_KEEP = ("blocks/*/action/kernel_vectors",)
-# The other action-loop kernels' vectors, kept whole while their kernel is on, for the same
-# reason. Deviceless (tiny, H100 target): with them stacked the fused residual's loop had
-# 23 slice copies a step, 120 kernels against the unfused 96.
-_A = "blocks/*/action/"
-FLAG_KEEP = {
-    "action_fused_residual": tuple(_A + n for n in (
-        "modulation", "self_attn/o/bias", "cross_attn/o/bias", "ffn/fc2/bias", "norm3/scale",
-        "norm3/bias")),  # `residual_norm`
-    "action_gelu_kernel": (_A + "ffn/fc1/bias",),  # `row_gemm.gelu`
-    "action_norm_kernel": (_A + "cross_attn/q/bias", _A + "cross_attn/norm_q/scale"),
-    "action_ffn_kernel": (_A + "ffn/fc1/bias",),  # `tma_ffn`
-}
+PACKINGS = ("vectors", "none", "layers", "stack", "small", "norms")
+DEFAULT_PACKING = "vectors"
 
 
 def kernel_keep(cfg) -> tuple[str, ...]:
-  """The weight patterns the Planner keeps whole for `cfg`'s kernels."""
-  return KERNEL_KEEP + sum((p for flag, p in FLAG_KEEP.items() if getattr(cfg, flag)), ())
-PACKINGS = ("vectors", "none", "layers", "stack", "small", "norms")
-DEFAULT_PACKING = "vectors"
+  """The weight patterns the Planner keeps whole for `cfg`'s kernels: `KERNEL_KEEP` and the
+  vectors the on ones read (`blocks.KERNEL_READS`; deviceless, tiny, H100 target: with them
+  stacked the fused residual's loop had 23 slice copies a step, 120 kernels against 96)."""
+  reads = {path for flag, paths in blocks.KERNEL_READS.items() if getattr(cfg, flag)
+           for path in paths}
+  return KERNEL_KEEP + tuple(f"blocks/*/action/{path}" for path in sorted(reads))
 
 
 class Planner:

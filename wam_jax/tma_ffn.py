@@ -200,7 +200,7 @@ def ffn_t(xT_KM, w1_KF, b1_F, w2_FN, b2_N, *, ctas: int = 128, tile_k: int = 128
   """yT [N, M] = (GELU(x W1 + b1) W2 + b2)^T."""
   part2 = ffn_partials(xT_KM, w1_KF, b1_F, w2_FN, ctas=ctas, tile_k=tile_k, gelu=gelu,
                        extra_barriers=extra_barriers)
-  return (part2.sum(0) + b2_N.astype(jnp.float32)[:, None]).astype(out_dtype)
+  return _sum_t(part2, b2_N).astype(out_dtype)
 
 
 def ffn(x_MK, w1_KF, b1_F, w2_FN, b2_N, *, ctas: int = 128, tile_k: int = 128,
@@ -208,7 +208,12 @@ def ffn(x_MK, w1_KF, b1_F, w2_FN, b2_N, *, ctas: int = 128, tile_k: int = 128,
   """y [M, N] = GELU(x W1 + b1) W2 + b2 in the model's layout: the split sum, the bias and
   the transpose back to rows are one XLA fusion."""
   part2 = ffn_partials(x_MK, w1_KF, b1_F, w2_FN, rows=True, ctas=ctas, tile_k=tile_k)
-  return (part2.sum(0) + b2_N.astype(jnp.float32)[:, None]).T.astype(out_dtype)
+  return _sum_t(part2, b2_N).T.astype(out_dtype)
+
+
+def _sum_t(part2, b2_N) -> jax.Array:
+  """yT [N, M] fp32: the down-projection's split partials summed, b2 added."""
+  return part2.sum(0) + b2_N.astype(jnp.float32)[:, None]
 
 
 def reference(x_MK, w1_KF, b1_F, w2_FN, b2_N, out_dtype=jnp.bfloat16):

@@ -30,7 +30,6 @@ Letters: M rows (tokens), K input width, N output width, S splits.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -58,7 +57,8 @@ def supports(xT_KM, w_KN, tiling: TmaTiling) -> str | None:
   if n % TILE_N:
     return f"output width {n} is not a multiple of {TILE_N}"
   if k % (tiling.splits * tiling.tile_k) or tiling.tile_k % 32:
-    return f"input width {k} is not {tiling.splits} splits of tile_k {tiling.tile_k} (a multiple of 32)"
+    return (f"input width {k} is not {tiling.splits} splits of tile_k {tiling.tile_k} "
+            "(a multiple of 32)")
   if xT_KM.dtype != w_KN.dtype or w_KN.dtype != jnp.bfloat16:
     return f"dtypes {xT_KM.dtype} and {w_KN.dtype}: the kernel takes bf16"
   return None
@@ -152,7 +152,6 @@ def reference_t(xT_KM, w_KN, bias_N, out_dtype=jnp.bfloat16):
   return (y if bias_N is None else y + bias_N.astype(jnp.float32)[:, None]).astype(out_dtype)
 
 
-@functools.cache
 def splits_for(k: int, n: int, tile_k: int, ctas: int = 128) -> int:
   """The fewest K splits that give at least `ctas` CTAs (each split a multiple of tile_k)."""
   s = 1
