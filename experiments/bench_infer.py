@@ -71,7 +71,7 @@ def pct(xs, q):
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
                 "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits", "max_block",
                 "merge", "own", "fused", "gelu", "norm", "gemm", "gblocks", "rsplits", "tail",
-                "middle", "head", "ktiling", "kprograms", "ffn", "xla_*")
+                "middle", "head", "ktiling", "kprograms", "ffn", "pf", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -132,6 +132,8 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["action_kernel_tiling"] = tiling + (0,) * (len(tiling) == 3)
     elif key == "ffn":  # 1: the loop's FFN as one Mosaic GPU (TMA) kernel (`tma_ffn`)
       overrides["action_ffn_kernel"] = bool(int(value))
+    elif key == "pf":  # 1: the loop's weights prefetched into L2 ahead (`l2_prefetch`)
+      overrides["action_l2_prefetch"] = bool(int(value))
     elif key == "kprograms":  # their grid: "programs[,per_sm]"
       programs, *per_sm = (int(v) for v in value.split(","))
       overrides["action_tail_programs"] = programs

@@ -36,11 +36,15 @@ flight per CTA), progs (CTAs a GEMM at least: K is split until N / 64 x splits r
 only (as above; "xla_tx" runs the others), ffn (1: up and down as one `tma_ffn` kernel, the
 hidden layer linear as here, both weights in flight from its start), bar (with ffn: that
 many empty grid barriers more in it; the time over bar=0, over 30 x bar, is one barrier).
+"xla" takes options too: nk (that many small kernels, `gap`, after each GEMM: the loop's
+attentions and elementwise kernels, under which HBM idles) and pf (`l2_prefetch` calls,
+`PREFETCH`: which weights are pulled into L2 ahead, and where).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import jax
@@ -49,7 +53,7 @@ import numpy as np
 import tyro
 
 from experiments import benchlog
-from wam_jax import row_gemm, tma_ffn, tma_gemm
+from wam_jax import l2_prefetch, row_gemm, tma_ffn, tma_gemm
 
 # (name, input width, output width) of the action expert's GEMMs at `wam-5b`, in order.
 SHAPES = (("qkv", 1024, 9216), ("o", 3072, 1024), ("cross_q", 1024, 1024),
@@ -77,7 +81,7 @@ class Args:
 def parse(variant: str) -> tuple[str, dict]:
   """"pallas:bn=32,t=1" -> ("pallas", {"bn": 32, "t": 1})."""
   impl, _, rest = variant.partition(":")
-  known = {"pallas": {"bn", "bk", "w", "st", "t", "progs", "only"},
+  known = {"xla": {"pf", "nk"}, "pallas": {"bn", "bk", "w", "st", "t", "progs", "only"},
            "tma": {"tk", "st", "progs", "only", "ffn", "bar"}}
   if impl not in ("xla", "xla_t", "xla_x", "xla_tx", "cublas", "cublas_t", "norms", *known):
     raise ValueError(f"variant {variant!r}: unknown implementation {impl!r}")
@@ -126,19 +130,44 @@ def gemm(impl: str, opts: dict, interpret: bool = False):
   return run
 
 
-def layer_pass(fns, x_MI, weights, acts_t: bool = False, o_whole: bool = False, ffn=None):
+def layer_pass(fns, x_MI, weights, acts_t: bool = False, o_whole: bool = False, ffn=None,
+               pf: int = 0, nk: int = 0):
   """The loop's order (`fns`: a GEMM per `SHAPES` entry): each GEMM reads the one before
   (o the q columns of q|k|v: its first rows if `acts_t`, all of it if `o_whole`, the TMA
   kernel reading the first rows itself: no slice copy); `ffn` (x, W1, b1, W2, b2), if
-  given, replaces the last two."""
+  given, replaces the last two. `nk` small kernels (`gap`) after each GEMM stand for the
+  loop's attentions and elementwise kernels; `pf` places `l2_prefetch` calls (`PREFETCH`)."""
   qkv, o, cross_q, cross_o, up, down = fns
-  for w_qkv, b_qkv, w_o, b_o, w_cq, b_cq, w_co, b_co, w_up, b_up, w_down, b_down in weights:
-    y = qkv(x_MI, w_qkv, b_qkv)
-    y = o(y if o_whole else y[:y.shape[0] // 3] if acts_t else y[:, :y.shape[1] // 3], w_o, b_o)
-    y = cross_o(cross_q(y, w_cq, b_cq), w_co, b_co)
+  gaps = lambda y: functools.reduce(lambda y, _: gap(y), range(nk), y)
+  for layer, (w_qkv, b_qkv, w_o, b_o, w_cq, b_cq, w_co, b_co, w_up, b_up, w_down,
+              b_down) in enumerate(weights):
+    rest, up_next = PREFETCH[pf](weights, layer)
+    x_MI = l2_prefetch.prefetch(x_MI, *rest) if rest else x_MI
+    y = gaps(qkv(x_MI, w_qkv, b_qkv))
+    y = gaps(o(y if o_whole else y[:y.shape[0] // 3] if acts_t else y[:, :y.shape[1] // 3],
+               w_o, b_o))
+    y = gaps(cross_o(gaps(cross_q(y, w_cq, b_cq)), w_co, b_co))
+    y = l2_prefetch.prefetch(y, *up_next) if up_next else y
     x_MI = (ffn(y, w_up, b_up, w_down, b_down) if ffn else
-            down(up(y, w_up, b_up), w_down, b_down))
+            gaps(down(gaps(up(y, w_up, b_up)), w_down, b_down)))
   return x_MI
+
+
+def gap(y):
+  """One small kernel: a row RMSNorm of y, kept from fusing with its neighbours."""
+  f = y.astype(jnp.float32)
+  f = f * jax.lax.rsqrt(jnp.mean(f * f, axis=-1, keepdims=True) + 1e-6)
+  return jax.lax.optimization_barrier(f.astype(y.dtype))
+
+
+# `pf`: what `l2_prefetch` asks for, as (at the layer's start, before its FFN): matrices only.
+PREFETCH = {
+    0: lambda w, l: ((), ()),
+    1: lambda w, l: (w[l][::2], ()),  # the layer's six, at its start
+    2: lambda w, l: (w[l][2::2], ()),  # all but q|k|v
+    3: lambda w, l: (w[l][2::2], w[(l + 1) % len(w)][:1]),  # and the next q|k|v before the FFN
+    4: lambda w, l: (w[l][8::2], ()),  # the FFN's two
+}
 
 
 def norms_pass(x_MI, weights):
@@ -183,7 +212,8 @@ def run_variant(a: Args, variant: str, x, weights, options) -> tuple[float, np.n
                                      extra_barriers=opts.get("bar", 0))
          ) if opts.get("ffn") else None
   one = (lambda x, w: norms_pass(x, w)) if impl == "norms" else (
-      lambda x, w: layer_pass(fns, x, w, acts_t, impl == "tma" and only >> 1 & 1, ffn))
+      lambda x, w: layer_pass(fns, x, w, acts_t, impl == "tma" and only >> 1 & 1, ffn,
+                              opts.get("pf", 0), opts.get("nk", 0)))
   looped = lambda x, w, steps: jax.lax.fori_loop(0, steps, lambda _, x: one(x, w), x)
   x = x.T.copy() if acts_t else x
   compiled = jax.jit(looped, compiler_options=options).lower(x, weights, 1).compile()

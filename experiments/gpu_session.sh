@@ -2,8 +2,8 @@
 # One device call's worth of GPU benchmarks, most important first; each step starts only if
 # its time budget still fits inside the call. Results: $OUT/results.jsonl (one line a result,
 # each with its bench's fields), logs: $OUT/session.log. With no settings it runs the default
-# variants below, traced, after the TMA kernels' bench (TMA=0 skips it), then
-# `bench_dispatch`; the optional probes (KERNELS, LOOP_GEMM, VLOG,
+# variants below, traced, after the L2 prefetch bench (PF=0 skips it), then
+# `bench_dispatch`; the optional probes (TMA, KERNELS, LOOP_GEMM, VLOG,
 # THUNKS, DECODE, GELU, SEPARATE, MAX_MODES, SERVE, CB_LOG) are off unless set; DISPATCH is
 # on unless DISPATCH=0.
 #   bash experiments/gpu_session.sh [VARIANT ...]   (on the device, with wheels/ carried)
@@ -52,10 +52,11 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # buffers than `P`, since cut to 30. Session 38 (H200, 630 buffers): `K` 33.85 against `P`
 # 30.54, every kernel still behind XLA's (tail 23.0 against 18.9 us, middle 18.2 / 14.8,
 # head 20.2 / 17.0, best of ten settings each): so the Triton kernels' bench is off by
-# default (KERNELS="tail middle head" runs it) and the default variants are `P ffn=1` (the
-# FFN as one Mosaic kernel, `tma_ffn`) and `P`, traced (`trace_plan.launch` splits the host
-# time before the first kernel), after the TMA bench (a short call: BENCH_ARGS="--plan_only"
-# DISPATCH=0). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all 1,299
+# default (KERNELS="tail middle head" runs it). Session 39 (H100): the FFN as one Mosaic
+# kernel (`P ffn=1`) +1.3 ms. The default variants are now `P pf=1` (the loop's weights
+# prefetched into L2 ahead of their GEMMs, `l2_prefetch`) and `P`, traced
+# (`trace_plan.launch` splits the host time before the first kernel), after the prefetch
+# bench (a short call: BENCH_ARGS="--plan_only" DISPATCH=0). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all 1,299
 # buffers against one handed 100 (its first row).
 # XLA's exhaustive Triton tiling search (`xla_gpu_exhaustive_tiling_search=true`) needs a
 # call of its own: after other variants its compile took as long as theirs (30 s) and it
@@ -63,7 +64,7 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # alone (session 33, H200) its process did not finish within 330 s: no serving option.
 if (( $# == 0 )); then
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P ffn=1" "$P"
+  set -- "$P pf=1" "$P"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations
@@ -164,15 +165,21 @@ export -f cb_summary cb_log cmd_buffer_log
 # (LOOP_GEMM=1, LOOP_GEMM_S seconds, 150 by default; first, as it decides what to build).
 (( ${LOOP_GEMM:-0} )) && step ${LOOP_GEMM_S:-150} python -m experiments.bench_loop_gemm \
   --out "$OUT/results.jsonl" ${LOOP_GEMM_ARGS:-}
-# The same chain with Mosaic GPU's TMA kernels (`tma_gemm`, `tma_ffn`; on by default, TMA=0
-# skips it; TMA_S seconds, 280 by default: each variant compiles ~40 s of Mosaic kernels).
-# Session 38 (H200): six TMA GEMMs 36.2-39.6 us a layer against XLA's 37.6-39.6; the FFN as
-# one kernel right (max deviation as XLA's) but +75 us, its grid barriers' 128 contending
-# compare-and-swaps (since replaced by one counting CTA and read-only flags: untimed);
-# `bar=4` times a barrier.
-(( ${TMA:-1} )) && step ${TMA_S:-280} python -m experiments.bench_loop_gemm \
+# The same chain with Mosaic GPU's TMA kernels (`tma_gemm`, `tma_ffn`; TMA=1 runs it, off by
+# default; TMA_S seconds, 280 by default: each variant compiles ~40 s of Mosaic kernels).
+# Session 38 (H200): six TMA GEMMs 36.2-39.6 us a layer against XLA's 37.6-39.6. Session 39
+# (H100, one process): XLA 40.44, TMA 40.97, the FFN as one kernel 43.85 (its barrier rebuilt
+# with one counting CTA), with 4 barriers more 49.28: 1.36 us a grid barrier, as much as the
+# kernel boundary it replaces; `plan` `P ffn=1` 32.95 against `P` 31.62 ms.
+(( ${TMA:-0} )) && step ${TMA_S:-280} python -m experiments.bench_loop_gemm \
   --out "$OUT/results.jsonl" --variants xla "tma:tk=64,st=8" "tma:tk=64,st=8,ffn=1" \
-  "tma:tk=64,st=8,ffn=1,bar=4" "tma:tk=128,st=4,ffn=1"
+  "tma:tk=64,st=8,ffn=1,bar=4"
+# The chain with its weights pulled into L2 ahead by `l2_prefetch` (PF=1, on by default;
+# PF_S seconds, 200 by default), bare (`pf`) and with two small kernels after each GEMM
+# standing for the loop's attentions and elementwise kernels (`nk=2`), XLA first and last.
+(( ${PF:-1} )) && step ${PF_S:-200} python -m experiments.bench_loop_gemm \
+  --out "$OUT/results.jsonl" --variants xla xla:pf=1 xla:pf=2 xla:pf=3 xla:pf=4 xla:nk=2 \
+  xla:nk=2,pf=3 xla:nk=2,pf=2 xla
 # Each persistent kernel on cold weights against XLA's kernels for it, and the cost of a
 # grid barrier (KERNELS="tail middle head" runs them, none by default; KERNEL_BENCH_S seconds
 # each, 120 by default; KERNEL_BENCH_ARGS, e.g. "--variants xla fused:stages=6").

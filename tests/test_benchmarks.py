@@ -121,7 +121,7 @@ def test_loop_gemm_bench_agrees_across_layouts_and_kernels():
   refused by name."""
   rows = bench_loop_gemm.main(bench_loop_gemm.Args(
       variants=("xla", "xla_t", "pallas:bn=16,bk=64,st=3,progs=32",
-                "pallas:bn=16,bk=64,t=1,only=1", "norms", "xla_tx"),
+                "pallas:bn=16,bk=64,t=1,only=1", "norms", "xla_tx", "xla:pf=3"),
       layers=2, scale=16, steps=(1, 2), calls=1, interpret=True))
   assert [r["variant"] for r in rows][0] == "xla" and "error" not in str(rows)
   for r in rows[1:4] + rows[5:]:  # xla_tx: the chain on transposed activations
@@ -130,6 +130,10 @@ def test_loop_gemm_bench_agrees_across_layouts_and_kernels():
                                           bench_loop_gemm.shapes(16)) / 1e6, 1)
   assert rows[4]["us_per_kernel"] == pytest.approx(rows[4]["us_per_layer"] / 12, abs=0.01)
   assert "max_dev_vs_first" not in rows[4]
+  assert rows[6]["max_dev_vs_first"] == 0.0  # off CUDA a prefetch is no op at all
+  layers = [tuple(f"{g}{l}" for g in "QqOoCcDdUuFf") for l in range(3)]  # W, b per GEMM
+  assert bench_loop_gemm.PREFETCH[3](layers, 2) == (("O2", "C2", "D2", "U2", "F2"), ("Q0",))
+  assert bench_loop_gemm.PREFETCH[1](layers, 0) == (("Q0", "O0", "C0", "D0", "U0", "F0"), ())
   with pytest.raises(ValueError, match="unknown implementation"):
     bench_loop_gemm.parse("triton:bn=16")
   with pytest.raises(ValueError, match="not understood"):

@@ -22,8 +22,8 @@ import jax.numpy as jnp
 from flax import nnx
 
 from wam_jax import (action_head, action_middle, action_tail, attention, axes,
-                     decode_attention, layers, persistent, residual_norm, rope, row_gemm,
-                     tma_ffn)
+                     decode_attention, l2_prefetch, layers, persistent, residual_norm, rope,
+                     row_gemm, tma_ffn)
 from wam_jax.configs import ModelConfig
 
 ACT = (axes.BATCH, axes.SEQ, axes.EMBED)
@@ -242,21 +242,36 @@ class DiTBlock(nnx.Module):
 
   def finish(self, x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_len, implementation=None,
              decode=None, gemms: Mapping[str, layers.Gemm] | None = None,
-             ffn_kernel: bool = False):
+             ffn_kernel: bool = False, prefetch: tuple[jax.Array, ...] = ()):
     """Everything after the self-attention core: o-proj, cross-attention, FFN (`decode`: the
     Pallas cross-attention's kernel settings; `gemms`: other GEMMs by `ACTION_GEMMS` name;
-    `ffn_kernel`: the FFN as one Mosaic GPU kernel, `tma_ffn`)."""
+    `ffn_kernel`: the FFN as one Mosaic GPU kernel, `tma_ffn`; `prefetch`: weights pulled
+    into L2 before the FFN, `l2_prefetch`: its input is a kernel's output anyway, where the
+    cross-attention's would split the fusion of its merge)."""
     g = (gemms or {}).get
     x, c = self.attend_context(x_BLD, o_BLHK, mod, ctx_k, ctx_v, ctx_len, implementation,
                                decode, gemms)
     x = x + self.cross_attn.out(c, g("cross_o")).astype(jnp.float32)
     h = layers.adaln(x, mod[3], mod[4], self.eps)
+    if prefetch:  # on the compute-dtype rows the FFN reads: the adaLN fusion writes them
+      h = l2_prefetch.prefetch(h.astype(self.ffn.fc1.dtype), *prefetch)
     if ffn_kernel and (y := self.ffn_kernel(h)) is not None:
       return axes.constrain(x + layers.gate(y, mod[5]), ACT)
     h = self.ffn.fc1(h, g("ffn_up"))
     h = axes.constrain(layers.gelu_tanh(h), (axes.BATCH, axes.SEQ, axes.MLP))
     x = x + layers.gate(self.ffn.fc2(h, g("ffn_down")), mod[5])
     return axes.constrain(x, ACT)
+
+  def qkv_weights(self) -> tuple[jax.Array, ...]:
+    """The q|k|v projection's matrices (one fused, or q, k and v)."""
+    a = self.self_attn
+    return tuple(lin.kernel[...] for lin in ((a.qkv,) if a.qkv is not None else (a.q, a.k, a.v)))
+
+  def later_weights(self) -> tuple[jax.Array, ...]:
+    """The matrices a layer reads after its q|k|v GEMM, in order (what `l2_prefetch` pulls
+    in under the self-attention)."""
+    return tuple(lin.kernel[...] for lin in (self.self_attn.o, self.cross_attn.q,
+                                             self.cross_attn.o, self.ffn.fc1, self.ffn.fc2))
 
   def ffn_kernel(self, h_BLD) -> jax.Array | None:
     """The FFN of a decode step's rows as `tma_ffn.ffn` on CUDA (its jnp reference
@@ -326,7 +341,8 @@ def video_block(block: DiTBlock, x_v, video: Stream, ctx_kv, layout: attention.L
   return block.finish(x_v, o, mod, ctx_kv[0], ctx_kv[1], video.ctx_len, cfg.attention_impl), (k, v)
 
 
-def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: ModelConfig):
+def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: ModelConfig,
+                 next_qkv: tuple[jax.Array, ...] | None = None):
   """The action expert alone against cached video K/V (one step of the action loop).
 
   `slots_kv`: per-layer K/V of the 4P cached prefix rows, followed — where the loop carries
@@ -335,7 +351,11 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
   rewrite all 4P + H_a rows of every layer at every step. The Pallas kernel instead reads
   the prefix and the step's own K/V where they lie. With `cfg.action_tail_kernel` (and
   `action_middle_kernel`) what follows the self-attention runs as persistent kernels
-  (`wam_jax.persistent`), and with `action_head_kernel` what comes before it. Returns
+  (`wam_jax.persistent`), and with `action_head_kernel` what comes before it. Given
+  `next_qkv` (the next layer's `qkv_weights`: the model passes them for per-layer blocks
+  under `cfg.action_l2_prefetch`; in a layer scan a weight handed to a kernel would be a
+  copy of its slice), the layer's later weights are prefetched into L2 after its q|k|v
+  GEMM and `next_qkv` before its FFN (`l2_prefetch`). Returns
   (x_a, the carried K/V).
   """
   b, l, d = x_a.shape
@@ -354,12 +374,15 @@ def action_block(block: DiTBlock, x_a, action: Stream, slots_kv, ctx_kv, cfg: Mo
                           cfg.dtype).reshape(b, l, -1)
   else:
     h = layers.adaln(x_a, mod[0], mod[1], block.eps)
+  ahead = block.later_weights() if next_qkv is not None else ()
   o, slots_kv = _action_self_attention(block, h, action, slots_kv, cfg, gemms.get("qkv"),
-                                       partials=cfg.action_middle_kernel, head=head)
+                                       partials=cfg.action_middle_kernel, head=head,
+                                       prefetch=ahead)
   impl = cfg.action_attention_impl or cfg.attention_impl
   if not cfg.action_tail_kernel:
     x_a = block.finish(x_a, o, mod, ctx_kv[0], ctx_kv[1], action.ctx_len, impl,
-                       cfg.decode_kernel(1), gemms, cfg.action_ffn_kernel)
+                       cfg.decode_kernel(1), gemms, cfg.action_ffn_kernel,
+                       prefetch=next_qkv or ())
     return x_a, slots_kv
   # The Pallas attentions' key splits come unmerged: the kernels after them merge them.
   cross = dict(cfg.decode_kernel(1), partials=True)
@@ -398,11 +421,13 @@ def action_gemms(cfg: ModelConfig) -> dict[str, layers.Gemm]:
 
 def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg: ModelConfig,
                            gemm: layers.Gemm | None = None, partials: bool = False,
-                           head: bool = False):
+                           head: bool = False, prefetch: tuple[jax.Array, ...] = ()):
   """Self-attention of the adaLN'd action tokens `h_BLD` over the cached prefix and
   themselves: (o [B, L, H, K], the carried K/V); `partials`: the Pallas kernel's key splits
   unmerged (`decode_attention.Partials`), for a kernel after it to merge. `head`: h is
-  instead `action_head`'s q|k|v [B, L, 3 I], q and k normed."""
+  instead `action_head`'s q|k|v [B, L, 3 I], q and k normed. `prefetch`: weights pulled
+  into L2 between the q|k|v projection and the attention (`l2_prefetch`)."""
+  ahead = lambda x: l2_prefetch.prefetch(x, *prefetch) if prefetch else x
   n_prefix = 4 * cfg.tokens_per_frame
   l = h_BLD.shape[1]
   q_layout = ((attention.ACTION, l),)
@@ -411,6 +436,7 @@ def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg
   if cfg.action_kv_slots:
     q, k, v = block.self_attn.query_key_value(h_BLD, gemm=gemm)
     q, k = rope.apply(q, action.cos, action.sin), rope.apply(k, action.cos, action.sin)
+    q = ahead(q)
     write = lambda slots, x: jax.lax.dynamic_update_slice_in_dim(slots, x.astype(slots.dtype),
                                                                  n_prefix, axis=1)
     slots_kv = write(slots_kv[0], k), write(slots_kv[1], v)
@@ -425,13 +451,15 @@ def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg
   normed = (cfg.action_norm_kernel and attn.qkv is not None
             and _norm_gemm(attn.qkv, attn.norm_qk, h_BLD, 3, cfg))
   if head:
-    y = h_BLD.reshape(-1, l, 3, attn.qkv.sizes[0] // cfg.head_dim, cfg.head_dim)
+    y = ahead(h_BLD.reshape(-1, l, 3, attn.qkv.sizes[0] // cfg.head_dim, cfg.head_dim))
     q, own_kv, norms = (y, 0), ((y, 1), (y, 2)), (None, None)
   elif normed:
     y, (q_norm, k_norm) = normed
+    y = ahead(y)
     q, own_kv, norms = (y, 0), ((y, 1), (y, 2)), (q_norm, k_norm)
   else:
     qk, v_src = attn.query_key_value(h_BLD, joint=True, gemm=gemm)
+    qk = ahead(qk)
     q, own_kv, norms = (qk, 0), ((qk, 1), v_src), (None, None)
   prefix = tuple(x.astype(q[0].dtype) for x in slots_kv)
   o = attention.cached_attention(q, prefix, own_kv, impl, rope=(action.cos, action.sin),

@@ -128,9 +128,14 @@ class ModelConfig:
   action_kernel_tiling: tuple[int, int, int, int] = (64, 128, 4, 0)  # = persistent.TILING
   # The action loop's FFN (up, GELU, down) as one Mosaic GPU kernel, both weights streamed
   # by TMA from its start (`wam_jax.tma_ffn`; XLA's math off CUDA and where the widths do
-  # not fit its tiles). Deviceless: 583 kernels an Euler step instead of 612. Session 38
-  # (H200): right, but slower until its grid barriers were rebuilt (untimed since).
+  # not fit its tiles). Deviceless: 583 kernels an Euler step instead of 612. Session 39
+  # (H100): `plan` 32.95 ms against 31.62 without (a grid barrier costs 1.36 us).
   action_ffn_kernel: bool = False
+  # The action loop's weights pulled into L2 ahead of their GEMMs (`wam_jax.l2_prefetch`, TMA
+  # prefetches issued by one short kernel that waits for none of them): a layer's o, cross
+  # q / o and FFN weights after its q|k|v GEMM (streamed under the self-attention), the next
+  # layer's q|k|v before its FFN. Per-layer (served) blocks only; none off CUDA.
+  action_l2_prefetch: bool = False
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
   # each layer's weights out of the stack every iteration; unrolling lets XLA read them in place.
@@ -195,6 +200,9 @@ class ModelConfig:
       raise ValueError(f"{self.name}: action_ffn_kernel runs the FFN's GEMMs itself (not "
                        "with action_tail_kernel, action_fused_residual or their "
                        "action_gemm_kernel)")
+    if self.action_l2_prefetch and (self.action_tail_kernel or self.action_fused_residual):
+      raise ValueError(f"{self.name}: action_l2_prefetch places its calls in the plain action "
+                       "block (not with action_tail_kernel or action_fused_residual)")
     if self.action_tail_programs < 1 or self.action_tail_per_sm < 1:
       raise ValueError(f"{self.name}: action_tail_programs={self.action_tail_programs}, "
                        f"action_tail_per_sm={self.action_tail_per_sm}: each >= 1")

@@ -334,10 +334,15 @@ class WorldActionModel(nnx.Module):
     block = blocks.fused_action_block if cfg.action_fused_residual else blocks.action_block
 
     def layer(blk, carry, xs):
-      k, v, ck, cv = xs
-      return block(blk.action, carry, stream, (k, v), (ck, cv), cfg)
+      k, v, ck, cv, *nxt = xs
+      extra = dict(next_qkv=nxt[0]) if nxt else {}
+      return block(blk.action, carry, stream, (k, v), (ck, cv), cfg, **extra)
 
     xs = (*kv, cache["ctx_k"], cache["ctx_v"])
+    if cfg.action_l2_prefetch and isinstance(self.blocks, nnx.List):
+      # Each layer prefetches the next one's q|k|v (the last: layer 0's, for the next step).
+      n = len(self.blocks)
+      xs += ([self.blocks[(i + 1) % n].action.qkv_weights() for i in range(n)],)
     if cfg.action_fused_residual:
       b, l, _ = x_a.shape
       unstacked = isinstance(self.blocks, nnx.List)  # a Python loop: no zeros to carry in

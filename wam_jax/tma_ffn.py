@@ -18,6 +18,12 @@ Phases, CTA c of C:
   3. barrier; down: output tile c // S2 of N / 64, split c % S2 of F: fp32 `part2` [S2, N, M].
 The caller (`ffn_t`, `ffn`) sums part2 and adds b2 in one XLA fusion.
 
+Measured (session 39, H100, `bench_loop_gemm`, one process): the loop's six GEMMs 40.44 us a
+layer in XLA, 40.97 as TMA GEMMs, 43.85 with this kernel for the FFN: slower than its two
+GEMMs. With 4 empty barriers more, 49.28: a grid barrier costs 1.36 us, as much as the
+kernel boundary it replaces, so a kernel of phases saves no launch cost here. `plan` with
+it (`action_ffn_kernel`) 32.95 ms against 31.62.
+
 Letters: M rows, K model width, F hidden width, N output width, S splits, C CTAs.
 """
 
