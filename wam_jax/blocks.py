@@ -426,7 +426,8 @@ def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg
   themselves: (o [B, L, H, K], the carried K/V); `partials`: the Pallas kernel's key splits
   unmerged (`decode_attention.Partials`), for a kernel after it to merge. `head`: h is
   instead `action_head`'s q|k|v [B, L, 3 I], q and k normed. `prefetch`: weights pulled
-  into L2 between the q|k|v projection and the attention (`l2_prefetch`)."""
+  into L2 between the q|k|v projection and the attention (`l2_prefetch`; the plain block's
+  paths only: the config refuses it with the head kernel and the fused residual)."""
   ahead = lambda x: l2_prefetch.prefetch(x, *prefetch) if prefetch else x
   n_prefix = 4 * cfg.tokens_per_frame
   l = h_BLD.shape[1]
@@ -451,11 +452,10 @@ def _action_self_attention(block: DiTBlock, h_BLD, action: Stream, slots_kv, cfg
   normed = (cfg.action_norm_kernel and attn.qkv is not None
             and _norm_gemm(attn.qkv, attn.norm_qk, h_BLD, 3, cfg))
   if head:
-    y = ahead(h_BLD.reshape(-1, l, 3, attn.qkv.sizes[0] // cfg.head_dim, cfg.head_dim))
+    y = h_BLD.reshape(-1, l, 3, attn.qkv.sizes[0] // cfg.head_dim, cfg.head_dim)
     q, own_kv, norms = (y, 0), ((y, 1), (y, 2)), (None, None)
   elif normed:
     y, (q_norm, k_norm) = normed
-    y = ahead(y)
     q, own_kv, norms = (y, 0), ((y, 1), (y, 2)), (q_norm, k_norm)
   else:
     qk, v_src = attn.query_key_value(h_BLD, joint=True, gemm=gemm)
