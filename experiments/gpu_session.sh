@@ -2,10 +2,9 @@
 # One device call's worth of GPU benchmarks, most important first; each step starts only if
 # its time budget still fits inside the call. Results: $OUT/results.jsonl (one line a result,
 # each with its bench's fields), logs: $OUT/session.log. With no settings it runs the default
-# variants below, traced, after the L2 prefetch bench (PF=0 skips it), then
-# `bench_dispatch`; the optional probes (TMA, KERNELS, LOOP_GEMM, VLOG,
-# THUNKS, DECODE, GELU, SEPARATE, MAX_MODES, SERVE, CB_LOG) are off unless set; DISPATCH is
-# on unless DISPATCH=0.
+# variant below, traced, then `bench_dispatch`; the optional probes (PF, TMA, KERNELS,
+# LOOP_GEMM, VLOG, THUNKS, DECODE, GELU, SEPARATE, MAX_MODES, SERVE, CB_LOG) are off unless
+# set; DISPATCH is on unless DISPATCH=0.
 #   bash experiments/gpu_session.sh [VARIANT ...]   (on the device, with wheels/ carried)
 # wheels/ (gitignored; the device image lacks tyro), fetched here once:
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 \
@@ -53,10 +52,10 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # 30.54, every kernel still behind XLA's (tail 23.0 against 18.9 us, middle 18.2 / 14.8,
 # head 20.2 / 17.0, best of ten settings each): so the Triton kernels' bench is off by
 # default (KERNELS="tail middle head" runs it). Session 39 (H100): the FFN as one Mosaic
-# kernel (`P ffn=1`) +1.3 ms. The default variants are now `P pf=1` (the loop's weights
-# prefetched into L2 ahead of their GEMMs, `l2_prefetch`) and `P`, traced
-# (`trace_plan.launch` splits the host time before the first kernel), after the prefetch
-# bench (a short call: BENCH_ARGS="--plan_only" DISPATCH=0). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all 1,299
+# kernel (`P ffn=1`) +1.3 ms. Session 40 (H200): the loop's weights prefetched into L2
+# ahead of their GEMMs (`P pf=1`, `l2_prefetch`) +5.9 ms, its bench (PF=1) slower in every
+# placement. The default variant is now `P` alone, traced (`trace_plan.launch` splits the
+# host time before the first kernel; a short call: BENCH_ARGS="--plan_only" DISPATCH=0). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all 1,299
 # buffers against one handed 100 (its first row).
 # XLA's exhaustive Triton tiling search (`xla_gpu_exhaustive_tiling_search=true`) needs a
 # call of its own: after other variants its compile took as long as theirs (30 s) and it
@@ -64,7 +63,7 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # alone (session 33, H200) its process did not finish within 330 s: no serving option.
 if (( $# == 0 )); then
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P pf=1" "$P"
+  set -- "$P"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations
@@ -174,10 +173,12 @@ export -f cb_summary cb_log cmd_buffer_log
 (( ${TMA:-0} )) && step ${TMA_S:-280} python -m experiments.bench_loop_gemm \
   --out "$OUT/results.jsonl" --variants xla "tma:tk=64,st=8" "tma:tk=64,st=8,ffn=1" \
   "tma:tk=64,st=8,ffn=1,bar=4"
-# The chain with its weights pulled into L2 ahead by `l2_prefetch` (PF=1, on by default;
-# PF_S seconds, 200 by default), bare (`pf`) and with two small kernels after each GEMM
-# standing for the loop's attentions and elementwise kernels (`nk=2`), XLA first and last.
-(( ${PF:-1} )) && step ${PF_S:-200} python -m experiments.bench_loop_gemm \
+# The chain with its weights pulled into L2 ahead by `l2_prefetch` (PF=1 runs it, off by
+# default; PF_S seconds, 200 by default), bare (`pf`) and with two small kernels after each
+# GEMM standing for the loop's attentions and elementwise kernels (`nk=2`), XLA first and
+# last. Session 40 (H200, us a layer): xla 42.2 / 46.8, pf=1..4 49.2, 48.6, 61.2, 51.9;
+# nk=2 58.8, with pf=3 59.8, with pf=2 59.1: no placement gains.
+(( ${PF:-0} )) && step ${PF_S:-200} python -m experiments.bench_loop_gemm \
   --out "$OUT/results.jsonl" --variants xla xla:pf=1 xla:pf=2 xla:pf=3 xla:pf=4 xla:nk=2 \
   xla:nk=2,pf=3 xla:nk=2,pf=2 xla
 # Each persistent kernel on cold weights against XLA's kernels for it, and the cost of a

@@ -1,5 +1,5 @@
 """`l2_prefetch`: its boxes cover every weight once, its calls sit where the action loop
-needs them, it changes no value, and it lowers for an H100 as one aliased Mosaic call
+needs them, it changes no value, and it lowers for an H100 as one Mosaic call and no XLA copy
 (deviceless: needs jax-cuda12-plugin). What it buys is timed on the GPU (`bench_loop_gemm`
 `xla:pf=N` rows, `bench_infer` key `pf=1`)."""
 
@@ -41,12 +41,12 @@ def test_boxes_cover_every_row_once_and_balance_the_ctas(rows, ctas):
 
 
 def _prefetches(jaxpr) -> list[tuple]:
-  """The `l2_prefetch` calls of a jaxpr (nested ones too), as their weights' viewed shapes,
-  in program order."""
+  """The `l2_prefetch` kernels of a jaxpr (nested ones too), as their weights' viewed
+  shapes, in program order (`plgpu.kernel` traces to `mpmd_map`)."""
   found = []
   for eqn in jaxpr.eqns:
-    if eqn.primitive.name == "pallas_call" and "l2_prefetch" in str(eqn.params.get(
-        "name_and_src_info", eqn.params.get("name", ""))):
+    if eqn.primitive.name in ("mpmd_map", "pallas_call") and "l2_prefetch" in str(
+        eqn.params.get("name", "")):
       found.append(tuple(tuple(v.aval.shape) for v in eqn.invars[1:]))
     for sub in jax.extend.core.jaxprs_in_params(eqn.params):
       found += _prefetches(sub)
@@ -94,10 +94,10 @@ def test_prefetch_config_refuses_the_fused_blocks():
     configs.get("tiny", action_l2_prefetch=True, action_fused_residual=True)
 
 
-def test_prefetch_lowers_for_an_h100_as_one_aliased_call_without_a_device():
+def test_prefetch_lowers_for_an_h100_as_one_call_without_a_device():
   """Mosaic GPU lowers the prefetch at the loop's widths for an H100 target on this CPU: one
-  custom call whose output is its first operand (no copy), placed between the GEMM that
-  made it and the GEMM that reads it."""
+  custom call (it copies its operand through itself: no copy kernel of XLA's), placed
+  between the GEMM that made its operand and the GEMM that reads its output."""
   pytest.importorskip("jax_plugins.xla_cuda12", reason="deviceless lowering needs jax-cuda12-plugin")
   script = textwrap.dedent("""
       import jax, jax.numpy as jnp
@@ -112,9 +112,8 @@ def test_prefetch_lowers_for_an_h100_as_one_aliased_call_without_a_device():
                            S((1000, 128))).compile().as_text()
       entry = t[t.index("ENTRY"):]
       call = [l for l in entry.splitlines() if 'custom_call_target="mosaic' in l]
-      print((len(call), "output_to_operand_aliasing={{}: (0, {})}" in call[0],
-             t.count(" copy("), entry.index("mosaic") < entry.rindex("fusion(")))
+      print((len(call), t.count(" copy("), entry.index("mosaic") < entry.rindex("fusion(")))
   """)
   out = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True,
                        text=True, timeout=300, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
-  assert ast.literal_eval(out.stdout.strip().splitlines()[-1]) == (1, True, 0, True)
+  assert ast.literal_eval(out.stdout.strip().splitlines()[-1]) == (1, 0, True)

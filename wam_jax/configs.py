@@ -134,7 +134,8 @@ class ModelConfig:
   # The action loop's weights pulled into L2 ahead of their GEMMs (`wam_jax.l2_prefetch`, TMA
   # prefetches issued by one short kernel that waits for none of them): a layer's o, cross
   # q / o and FFN weights after its q|k|v GEMM (streamed under the self-attention), the next
-  # layer's q|k|v before its FFN. Per-layer (served) blocks only; none off CUDA.
+  # layer's q|k|v before its FFN. Per-layer (served) blocks only; none off CUDA. Session 40
+  # (H200): `plan` 36.57 ms against 30.67 without (see the module's numbers).
   action_l2_prefetch: bool = False
   remat: RematPolicy = "full"
   # Layer-scan unroll of the inference passes (prefill, action step): a rolled scan slices
