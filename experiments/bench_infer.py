@@ -70,8 +70,8 @@ def pct(xs, q):
 
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
                 "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits", "max_block",
-                "merge", "own", "fused", "gelu", "norm", "gemm", "gblocks", "rsplits", "tail",
-                "middle", "head", "ktiling", "kprograms", "ffn", "pf", "xla_*")
+                "merge", "lmerge", "own", "fused", "gelu", "norm", "gemm", "gblocks", "rsplits",
+                "tail", "middle", "head", "ktiling", "kprograms", "ffn", "pf", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -108,6 +108,8 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["decode_max_block"] = int(value)
     elif key == "merge":  # 1: the Pallas loop merges its key splits in a kernel of its own
       overrides["decode_merge_kernel"] = bool(int(value))
+    elif key == "lmerge":  # 1: the split that finishes last merges them (`last_merge`)
+      overrides["decode_last_merge"] = bool(int(value))
     elif key == "own":  # 1: self-attention's own keys in a kernel program of their own
       overrides["decode_own_split"] = bool(int(value))
     elif key == "fused":  # 1: residual adds + norms as one kernel each (`residual_norm`)

@@ -1,6 +1,11 @@
 """The Pallas decode-attention kernel (interpreted on CPU) against XLA's attention."""
 
+import ast
 import dataclasses
+import os
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import jax
@@ -12,6 +17,8 @@ from conftest import randomize_heads
 from wam_jax import attention, configs, decode_attention, inference, rope
 from wam_jax.batch import example_batch, observation
 from wam_jax.model import WorldActionModel
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _qkv(b=2, l=32, h=3, s=96, d=128, dtype=jnp.float32, seed=0):
@@ -34,15 +41,17 @@ def test_kernel_equals_xla_attention(k_splits, lengths):
                                                        interpret=True), out, atol=1e-6)
 
 
+@pytest.mark.parametrize("how", ["merge_kernel", "last_merge"])
 @pytest.mark.parametrize("lengths", [None, (50, 96), (0, 20)])
-def test_merge_kernel_equals_xla_merge(lengths):
-  """The key splits merged by a Pallas kernel of their own, written straight into [B, L, H, K]:
-  the same as XLA's merge, also where whole splits hold no valid key (length 20 leaves two of
-  three empty) and where a row has none at all (length 0: zeros)."""
+def test_merge_kernel_equals_xla_merge(lengths, how):
+  """The key splits merged by a Pallas kernel of their own, or by the split that finishes
+  last (its semaphores at nonzero bases), written straight into [B, L, H, K]: the same as
+  XLA's merge, also where whole splits hold no valid key (length 20 leaves two of three
+  empty) and where a row has none at all (length 0: zeros)."""
   q, k, v = _qkv()
   n = None if lengths is None else jnp.array(lengths)
   xla = decode_attention.attend(q, k, v, n, k_splits=3, interpret=True)
-  out = decode_attention.attend(q, k, v, n, k_splits=3, merge_kernel=True, interpret=True)
+  out = decode_attention.attend(q, k, v, n, k_splits=3, interpret=True, **{how: True})
   np.testing.assert_allclose(out, xla, rtol=1e-6, atol=1e-6)
   empty = int(lengths is not None and lengths[0] == 0)  # XLA's row would be the mean of v
   if empty:
@@ -58,11 +67,12 @@ def test_merge_kernel_equals_xla_merge(lengths):
                              rtol=1e-6, atol=1e-6)
 
 
-SPLITS = [(1, False, False), (3, False, False), (1, True, False), (3, True, True)]
+SPLITS = [(1, False, "xla"), (3, False, "xla"), (1, True, "xla"), (3, True, "merge_kernel"),
+          (3, False, "last_merge"), (3, True, "last_merge")]
 
 
-@pytest.mark.parametrize("k_splits,own_split,merge_kernel", SPLITS)
-def test_two_key_sets_equal_attention_over_their_concatenation(k_splits, own_split, merge_kernel):
+@pytest.mark.parametrize("k_splits,own_split,merge", SPLITS)
+def test_two_key_sets_equal_attention_over_their_concatenation(k_splits, own_split, merge):
   """Cached prefix + own rows, the own rows given as planes of larger arrays (as the action
   loop passes its rope output and fused q|k|v GEMM output); split, the own set goes whole to
   the last split or (`own_split`) to a program of its own."""
@@ -72,15 +82,16 @@ def test_two_key_sets_equal_attention_over_their_concatenation(k_splits, own_spl
   y = jnp.stack([ko * 0, ko * 0 + 5.0, vo], axis=2)  # v is plane 2; the others must not leak
   ref = jax.nn.dot_product_attention(q, jnp.concatenate([kp, ko], 1), jnp.concatenate([vp, vo], 1))
   out = decode_attention.attend((qk, 0), kp, vp, extra_kv=((qk, 1), (y, 2)), k_splits=k_splits,
-                                own_split=own_split, merge_kernel=merge_kernel, interpret=True)
+                                own_split=own_split, interpret=True,
+                                **({} if merge == "xla" else {merge: True}))
   np.testing.assert_allclose(out, ref, rtol=2e-5, atol=2e-5)
   np.testing.assert_array_equal(decode_attention.unplane((y, 2)), vo)
   with pytest.raises(ValueError, match="plane 3"):
     decode_attention.plane((y, 3))
 
 
-@pytest.mark.parametrize("k_splits,own_split,merge_kernel", SPLITS)
-def test_rotary_in_kernel_equals_rotating_first(k_splits, own_split, merge_kernel):
+@pytest.mark.parametrize("k_splits,own_split,merge", SPLITS)
+def test_rotary_in_kernel_equals_rotating_first(k_splits, own_split, merge):
   """q and the own keys unrotated with the queries' tables: the kernel rotates them on chip
   (pairs split and joined in registers) and must equal `rope.apply` then attention; the
   cached keys are taken as already rotated. The XLA fallback of `cached_attention` rotates
@@ -93,8 +104,8 @@ def test_rotary_in_kernel_equals_rotating_first(k_splits, own_split, merge_kerne
   ref = jax.nn.dot_product_attention(rq, jnp.concatenate([kp, rk], 1),
                                      jnp.concatenate([vp, vo], 1))
   out = decode_attention.attend((qk, 0), kp, vp, extra_kv=((qk, 1), vo), rope=(cos, sin),
-                                k_splits=k_splits, own_split=own_split,
-                                merge_kernel=merge_kernel, interpret=True)
+                                k_splits=k_splits, own_split=own_split, interpret=True,
+                                **({} if merge == "xla" else {merge: True}))
   np.testing.assert_allclose(out, ref, rtol=2e-5, atol=2e-5)
   xla = attention.cached_attention((qk, 0), (kp, vp), ((qk, 1), vo), "xla", rope=(cos, sin))
   np.testing.assert_allclose(xla, ref, rtol=2e-6, atol=2e-6)
@@ -139,20 +150,23 @@ def test_action_loop_with_pallas_attention_equals_xla():
   randomize_heads(model)
   obs = observation(example_batch(base, 2, seed=1))
   actions = {}
-  for impl, splits, merge, own in (("xla", (1, 1), False, False),
-                                   ("pallas", (1, 1), False, False),
-                                   ("pallas", (2, 1), False, False),
-                                   ("pallas", (2, 2), True, False), ("pallas", (2, 2), True, True)):
+  for impl, splits, merge, own in (("xla", (1, 1), "xla", False),
+                                   ("pallas", (1, 1), "xla", False),
+                                   ("pallas", (2, 1), "xla", False),
+                                   ("pallas", (2, 2), "kernel", False),
+                                   ("pallas", (2, 2), "kernel", True),
+                                   ("pallas", (2, 2), "last", True)):
     model.config = dataclasses.replace(base, action_attention_impl=impl, decode_splits=splits,
-                                       decode_merge_kernel=merge, decode_own_split=own)
+                                       decode_merge_kernel=merge == "kernel",
+                                       decode_last_merge=merge == "last", decode_own_split=own)
     attention._FALLBACKS.clear()
     planner = inference.Planner(model, 4)
     actions[impl, splits, merge, own] = planner.plan(obs, jax.random.key(2))
     assert not attention._FALLBACKS, attention._FALLBACKS  # every loop call took the kernel
-  xla = actions.pop(("xla", (1, 1), False, False))
+  xla = actions.pop(("xla", (1, 1), "xla", False))
   assert float(jnp.abs(xla).max()) > 0.5
-  for out in actions.values():  # unsplit, split (merged by XLA, by the merge kernel; own keys
-    # in a program of their own)
+  for out in actions.values():  # unsplit, split (merged by XLA, by the merge kernel, by the
+    # last split; own keys in a program of their own)
     np.testing.assert_allclose(out, xla, rtol=1e-4, atol=1e-4)
 
 
@@ -178,3 +192,28 @@ def test_pallas_action_loop_carries_no_kv_slots():
   assert cache["k"][0].shape[1] == 4 * base.tokens_per_frame  # the prefix alone
   assert not found, found
   assert base.action_kv_slots and slot_ops("xla")[1]
+
+
+def test_last_merge_lowers_for_an_h100_as_one_kernel_without_a_device():
+  """Deviceless (H100 target): the cross-attention shape with 11 key splits is four kernels
+  with XLA's merge and one with `last_merge` (its semaphores a literal of the program, no
+  broadcast or iota kernel to make them)."""
+  pytest.importorskip("jax_plugins.xla_cuda12", reason="deviceless lowering needs jax-cuda12-plugin")
+  script = textwrap.dedent("""
+      import jax, jax.numpy as jnp
+      from experiments import kernel_count
+      from wam_jax import decode_attention as da
+      sh = jax.sharding.NamedSharding(kernel_count.gpu_mesh("h100"), jax.sharding.PartitionSpec())
+      S = lambda s, d=jnp.bfloat16: jax.ShapeDtypeStruct(s, d, sharding=sh)
+      counts = []
+      for last in (False, True):
+        f = lambda q, k, v, n: da.attend(q, k, v, n, k_splits=11, last_merge=last)
+        t = jax.jit(f).lower(S((1, 32, 8, 128)), S((1, 704, 8, 128)), S((1, 704, 8, 128)),
+                             S((1,), jnp.int32)).compile().as_text()
+        entry = t[t.index("ENTRY"):]
+        counts.append(sum(" fusion(" in l or "custom-call(" in l for l in entry.splitlines()))
+      print(tuple(counts))
+  """)
+  out = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True,
+                       text=True, timeout=300, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+  assert ast.literal_eval(out.stdout.strip().splitlines()[-1]) == (4, 1)

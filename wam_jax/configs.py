@@ -82,6 +82,9 @@ class ModelConfig:
   decode_splits: tuple[int, int] = (1, 1)
   decode_max_block: int = 64
   decode_merge_kernel: bool = False
+  # The splits merged in the attention kernel itself, by the split that finishes last (a
+  # semaphore a head): no merge kernel at all (deviceless: 3 kernels a call fewer alone).
+  decode_last_merge: bool = False
   # Self-attention's own keys (the step's 32 rows) in a program of their own instead of the
   # last split's second task: the kernel's latency is one key block's (H200: -0.5 to +2 ms,
   # within the run-to-run spread).
@@ -212,6 +215,9 @@ class ModelConfig:
     if (len(tiling) != 4 or not all(map(pow2, tiling[:2])) or tiling[2] < 1 or tiling[3] < 0):
       raise ValueError(f"{self.name}: action_kernel_tiling={tiling} (block_n, block_k: "
                        "powers of two >= 16; Triton stages >= 1; ahead >= 0)")
+    if self.decode_merge_kernel and self.decode_last_merge:
+      raise ValueError(f"{self.name}: decode_merge_kernel and decode_last_merge are two ways "
+                       "of merging the key splits; pick one")
     if len(self.decode_splits) != 2 or min(self.decode_splits) < 1:
       raise ValueError(f"{self.name}: decode_splits={self.decode_splits} (self, cross), each >= 1")
     for field in ("align_source_block", "align_target_block", "student_block"):
@@ -254,7 +260,8 @@ class ModelConfig:
     """`decode_attention.attend` settings of the action loop's self- (0) or cross- (1)
     attention."""
     return {"k_splits": self.decode_splits[which], "max_block": self.decode_max_block,
-            "merge_kernel": self.decode_merge_kernel, "own_split": self.decode_own_split}
+            "merge_kernel": self.decode_merge_kernel, "last_merge": self.decode_last_merge,
+            "own_split": self.decode_own_split}
 
   @property
   def action_kv_slots(self) -> bool:

@@ -10,8 +10,11 @@ a single decode query would leave idle; parallelism is batch x heads (24 self, 8
 when `k_splits` > 1, splits of the first key set (later sets go to the last split, or with
 `own_split` to a program each) merged in XLA (H100, session 8: 6 splits of the
 self-attention's 384 cached keys took it from 25 to 10 us a call, with the rotation then done
-by strided loads) or by a second kernel (`merge`: one launch instead of XLA's two, 60 fewer
-kernels per action step at 30 layers, yet `plan` 2.3 ms slower on an H200, session 28).
+by strided loads), by a second kernel (`merge`: one launch instead of XLA's two, 60 fewer
+kernels per action step at 30 layers, yet `plan` 2.3 ms slower on an H200, session 28), or
+here, by the split that finishes last (`last_merge`: no merge launch at all; each program
+counts its arrival on a per-(batch, head) semaphore after writing its partial, and the one
+that arrives last merges them all and writes the output).
 
 The keys may come as two sets read where they lie — the cached prefix and the step's own
 rows — so the action loop writes no K/V into a joint buffer (2 kernels per layer and step);
@@ -137,7 +140,7 @@ def _rotate(x_LK, cos_LJ, sin_LJ):
 
 
 def _kernel(*refs, num_sets, masked, rotary, q_norm, k_norm, scale, max_block, split_count,
-            own_split):
+            own_split, last_merge, interpret):
   """One (batch, head, key split) program: online softmax over its keys, set by set.
 
   The first set is split `split_count` ways; a later set is read by the last of those
@@ -145,14 +148,20 @@ def _kernel(*refs, num_sets, masked, rotary, q_norm, k_norm, scale, max_block, s
   two sets one after the other: the kernel's latency is one set's). `rotary`: q and the last
   set's keys (one per query) arrive unrotated, with the queries' [L, K/2] cos/sin tables,
   and are rotated here. `q_norm` / `k_norm` = (tiles, width, eps): q / the last set's keys
-  arrive unnormed, with their `RowNorm` inputs, and are normed here (before any rotation)."""
+  arrive unnormed, with their `RowNorm` inputs, and are normed here (before any rotation).
+  `last_merge`: the partials go to whole-array outputs and the last program of a (batch,
+  head) to arrive merges them (`_merge_last`)."""
   q_ref, kv_refs = refs[0], refs[1:1 + 2 * num_sets]
   rest = list(refs[1 + 2 * num_sets:])
   len_ref = rest.pop(0) if masked else None
   cos_ref, sin_ref = (rest.pop(0), rest.pop(0)) if rotary else (None, None)
   qs_ref, qw_ref = (rest.pop(0), rest.pop(0)) if q_norm else (None, None)
   ks_ref, kw_ref = (rest.pop(0), rest.pop(0)) if k_norm else (None, None)
-  o_ref, *stat_refs = rest
+  if last_merge:
+    sem_ref, o_parts, m_parts, s_parts, o_ref = rest
+    stat_refs = []
+  else:
+    o_ref, *stat_refs = rest
   l, d = q_ref.shape
   q_LK = q_ref[...]
   if q_norm:
@@ -198,21 +207,71 @@ def _kernel(*refs, num_sets, masked, rotary, q_norm, k_norm, scale, max_block, s
     else:
       carry = run(carry)
   o_LK, m_L, s_L = carry
-  if stat_refs:  # split keys: unnormalised partials, merged outside
+  if last_merge:
+    _merge_last(o_LK, m_L, s_L, sem_ref, o_parts, m_parts, s_parts, o_ref, interpret)
+  elif stat_refs:  # split keys: unnormalised partials, merged outside
     o_ref[...] = o_LK.astype(o_ref.dtype)
     stat_refs[0][...], stat_refs[1][...] = m_L, s_L
   else:
     o_ref[...] = (o_LK / jnp.maximum(s_L, 1e-30)[:, None]).astype(o_ref.dtype)
 
 
-def _merge_kernel(o_ref, m_ref, s_ref, out_ref, *, splits):
-  """One (batch, head): the splits' unnormalised partials weighted by exp(m_j - max_j m_j)."""
-  m = [m_ref[j, :] for j in range(splits)]  # one [L] load per split: blocks stay powers of 2
+def _merged(o, m, s):
+  """[L, K] fp32: the splits' unnormalised partials (lists of J [L, K] / [L] tiles, loaded
+  by the caller) weighted by exp(m_j - max_j m_j)."""
   top_L = functools.reduce(jnp.maximum, m)
   w = [jnp.exp(m_j - top_L) for m_j in m]
-  acc_LK = sum(o_ref[j, :, :] * w_j[:, None] for j, w_j in enumerate(w))
-  den_L = sum(s_ref[j, :] * w_j for j, w_j in enumerate(w))
-  out_ref[...] = (acc_LK / jnp.maximum(den_L, 1e-30)[:, None]).astype(out_ref.dtype)
+  acc_LK = sum(o_j * w_j[:, None] for o_j, w_j in zip(o, w))
+  den_L = sum(s_j * w_j for s_j, w_j in zip(s, w))
+  return acc_LK / jnp.maximum(den_L, 1e-30)[:, None]
+
+
+def _merge_kernel(o_ref, m_ref, s_ref, out_ref, *, splits):
+  """One (batch, head): its splits' partials merged (one [L] load per split: blocks stay
+  powers of 2)."""
+  out = _merged([o_ref[j, :, :] for j in range(splits)], [m_ref[j, :] for j in range(splits)],
+                [s_ref[j, :] for j in range(splits)])
+  out_ref[...] = out.astype(out_ref.dtype)
+
+
+def _semaphores(n: int, programs: int) -> np.ndarray:
+  """`last_merge`'s n semaphores, each at a multiple of `programs` that every call leaves it
+  at: numpy, so a constant of the caller's program. Not zeros, nor an arange: XLA rewrites
+  a uniform constant as a broadcast and an arithmetic sequence as an iota, each a kernel of
+  its own a call; a fixed permutation of the multiples stays a literal."""
+  return np.random.RandomState(0).permutation(n).astype(np.int32) * programs
+
+
+def _merge_last(o_LK, m_L, s_L, sem_ref, o_parts, m_parts, s_parts, out_ref, interpret):
+  """`last_merge`'s end of a program: its partial to row (b, h, j) of the whole-array
+  outputs, then one arrival on semaphore b * H + h (`_semaphores`); the program that arrives
+  last (the count it saw is one short of a multiple of J) loads all J partials (volatile:
+  from L2, not a stale L1 line, since other SMs wrote them), merges them into the output
+  block and takes the J arrivals back, so the semaphore is where it was for the next call.
+  The CTA barrier before the arrival orders all its threads' stores before it (the atomic is
+  acq_rel at GPU scope); the one after the count orders the loads after it."""
+  bi, hi, j = pl.program_id(0), pl.program_id(1), pl.program_id(2)
+  splits, heads = pl.num_programs(2), pl.num_programs(1)
+  o_parts[bi, hi, j] = o_LK
+  m_parts[bi, hi, j] = m_L
+  s_parts[bi, hi, j] = s_L
+  if not interpret:  # programs run one after another when interpreted
+    plgpu.debug_barrier()
+  slot = bi * heads + hi
+  last = (plgpu.atomic_add(sem_ref, (slot,), jnp.int32(1)) + 1) % splits == 0
+
+  @pl.when(last)
+  def _():
+    if not interpret:
+      plgpu.debug_barrier()
+    n = o_parts.shape[2]
+    load = (lambda ref: ref[...]) if interpret else (
+        lambda ref: plgpu.load(ref, volatile=True))
+    out = _merged([load(o_parts.at[bi, hi, i]) for i in range(n)],
+                  [load(m_parts.at[bi, hi, i]) for i in range(n)],
+                  [load(s_parts.at[bi, hi, i]) for i in range(n)])
+    out_ref[...] = out.astype(out_ref.dtype)
+    plgpu.atomic_add(sem_ref, (slot,), jnp.int32(-n))
 
 
 @jax.tree_util.register_dataclass
@@ -252,7 +311,8 @@ def merge(o_BHJLK, m_BHJL, s_BHJL, dtype, *, kernel: bool = False, interpret: bo
 
 def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_kv=None, *,
            rope=None, k_splits: int = 1, max_block: int = 64, num_warps: int = 4,
-           num_stages: int = 2, merge_kernel: bool = False, own_split: bool = False,
+           num_stages: int = 2, merge_kernel: bool = False, last_merge: bool = False,
+           own_split: bool = False,
            q_norm: RowNorm | None = None, k_norm: RowNorm | None = None,
            partials: bool = False, interpret: bool = False) -> jax.Array | Partials:
   """softmax(q k^T / sqrt(K)) v over the first `kv_lengths_B` keys (all if None), and over
@@ -265,6 +325,7 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
 
   A row with no valid key returns zeros (XLA's masked softmax would return the mean of v).
   `merge_kernel`: merge the key splits in a second Pallas kernel instead of XLA's two.
+  `last_merge`: merge them in this kernel, by the split that finishes last.
   `own_split`: each later key set is a split of its own, not the last split's second task.
   `q_norm` / `k_norm`: q / the `extra_kv` keys come unnormed and are normed on chip.
   `partials`: split keys' outputs unmerged (`Partials`; merged as ever with one program).
@@ -307,9 +368,20 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
       specs, inputs = norm.inputs(l, d)
       in_specs, args = in_specs + specs, args + inputs
   dtype = q_src.dtype
+  last_merge = last_merge and programs > 1 and not partials
+  if last_merge and merge_kernel:
+    raise ValueError("decode attention: merge_kernel and last_merge are two ways of merging")
+  out_block = pl.BlockSpec((None, l, None, d), lambda bi, hi, j: (bi, 0, hi, 0))
   if programs == 1:
-    out_shape = [jax.ShapeDtypeStruct((b, l, h, d), dtype)]
-    out_specs = [pl.BlockSpec((None, l, None, d), lambda bi, hi, j: (bi, 0, hi, 0))]
+    out_shape, out_specs = [jax.ShapeDtypeStruct((b, l, h, d), dtype)], [out_block]
+  elif last_merge:
+    whole = pl.BlockSpec(memory_space=pl.ANY)
+    in_specs.append(whole)
+    args.append(_semaphores(b * h, programs))
+    out_shape = [jax.ShapeDtypeStruct((b, h, programs, l, d), jnp.float32)] + [
+        jax.ShapeDtypeStruct((b, h, programs, l), jnp.float32)] * 2 + [
+        jax.ShapeDtypeStruct((b, l, h, d), dtype)]
+    out_specs = [whole] * 3 + [out_block]
   else:
     stat_spec = pl.BlockSpec((None, None, None, l), lambda bi, hi, j: (bi, hi, j, 0))
     out_shape = [jax.ShapeDtypeStruct((b, h, programs, l, d), jnp.float32)] + [
@@ -319,7 +391,7 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   kernel = functools.partial(_kernel, num_sets=len(sets), masked=lengths is not None,
                              rotary=rope is not None, **norms,
                              scale=d ** -0.5, max_block=max_block, split_count=k_splits,
-                             own_split=own_split)
+                             own_split=own_split, last_merge=last_merge, interpret=interpret)
   outs = pl.pallas_call(
       kernel, grid=(b, h, programs), in_specs=in_specs, out_specs=out_specs,
       out_shape=out_shape, interpret=interpret, name="decode_attention",
@@ -327,6 +399,8 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   )(*args)
   if programs == 1:
     return outs[0]
+  if last_merge:
+    return outs[-1]
   if partials:
     return Partials(*outs)
   return merge(*outs, dtype, kernel=merge_kernel, interpret=interpret)
