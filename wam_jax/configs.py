@@ -83,7 +83,9 @@ class ModelConfig:
   decode_max_block: int = 64
   decode_merge_kernel: bool = False
   # The splits merged in the attention kernel itself, by the split that finishes last (a
-  # semaphore a head): no merge kernel at all (deviceless: 3 kernels a call fewer alone).
+  # semaphore a head): no merge kernel at all (deviceless: 492 kernels an Euler step against
+  # 612). H200, session 40, partials read by volatile loads: `plan` 34.09 ms against 29.81;
+  # plain loads since, untimed (`bench_infer` key `lmerge=1`).
   decode_last_merge: bool = False
   # Self-attention's own keys (the step's 32 rows) in a program of their own instead of the
   # last split's second task: the kernel's latency is one key block's (H200: -0.5 to +2 ms,

@@ -14,7 +14,10 @@ by strided loads), by a second kernel (`merge`: one launch instead of XLA's two,
 kernels per action step at 30 layers, yet `plan` 2.3 ms slower on an H200, session 28), or
 here, by the split that finishes last (`last_merge`: no merge launch at all; each program
 counts its arrival on a per-(batch, head) semaphore after writing its partial, and the one
-that arrives last merges them all and writes the output).
+that arrives last merges them all and writes the output; deviceless 492 kernels an Euler
+step against 612, yet with the partials read by volatile loads `plan` 34.09 ms against 29.81
+on an H200, session 40: ~7 us a call more, most likely those loads, which are serialized;
+it now reads them with plain loads, untimed).
 
 The keys may come as two sets read where they lie — the cached prefix and the step's own
 rows — so the action loop writes no K/V into a joint buffer (2 kernels per layer and step);
@@ -245,11 +248,13 @@ def _semaphores(n: int, programs: int) -> np.ndarray:
 def _merge_last(o_LK, m_L, s_L, sem_ref, o_parts, m_parts, s_parts, out_ref, interpret):
   """`last_merge`'s end of a program: its partial to row (b, h, j) of the whole-array
   outputs, then one arrival on semaphore b * H + h (`_semaphores`); the program that arrives
-  last (the count it saw is one short of a multiple of J) loads all J partials (volatile:
-  from L2, not a stale L1 line, since other SMs wrote them), merges them into the output
-  block and takes the J arrivals back, so the semaphore is where it was for the next call.
-  The CTA barrier before the arrival orders all its threads' stores before it (the atomic is
-  acq_rel at GPU scope); the one after the count orders the loads after it."""
+  last (the count it saw is one short of a multiple of J) loads all J partials, merges them
+  into the output block and takes the J arrivals back, so the semaphore is where it was for
+  the next call. The CTA barrier before the arrival orders all its threads' stores before it
+  (the atomic is acq_rel at GPU scope, so the writers' stores are released and the last
+  program's acquire makes them visible to its plain loads after the barrier that follows).
+  Not volatile loads: with them `plan` took 4.3 ms more (H200), most likely as each is
+  issued after the one before completes."""
   bi, hi, j = pl.program_id(0), pl.program_id(1), pl.program_id(2)
   splits, heads = pl.num_programs(2), pl.num_programs(1)
   o_parts[bi, hi, j] = o_LK
@@ -265,11 +270,8 @@ def _merge_last(o_LK, m_L, s_L, sem_ref, o_parts, m_parts, s_parts, out_ref, int
     if not interpret:
       plgpu.debug_barrier()
     n = o_parts.shape[2]
-    load = (lambda ref: ref[...]) if interpret else (
-        lambda ref: plgpu.load(ref, volatile=True))
-    out = _merged([load(o_parts.at[bi, hi, i]) for i in range(n)],
-                  [load(m_parts.at[bi, hi, i]) for i in range(n)],
-                  [load(s_parts.at[bi, hi, i]) for i in range(n)])
+    out = _merged([o_parts[bi, hi, i] for i in range(n)], [m_parts[bi, hi, i] for i in range(n)],
+                  [s_parts[bi, hi, i] for i in range(n)])
     out_ref[...] = out.astype(out_ref.dtype)
     plgpu.atomic_add(sem_ref, (slot,), jnp.int32(-n))
 
