@@ -9,7 +9,7 @@ model passes them (q and own k unrotated as planes of the q|k norm's output, rot
 own v a plane of the q|k|v GEMM's) and as plain rotated arrays; cross-attention (8 heads, 704 context keys, 641 valid); each against
 XLA's attention, over `num_warps` x `num_stages` x the largest key tile x key splits (of the
 prefix for self-attention; its own 32 rows go to the last split or, `own_split`, to a
-program of their own). Time per call
+program of their own) x how the splits merge (XLA, or `last_merge`). Time per call
 comes from `--chain` dependent calls in one program, so host dispatch is not in it; the
 inputs are random, and every kernel row carries its max error against XLA's output.
 """
@@ -39,6 +39,7 @@ class Args:
   splits: tuple[int, ...] = (1, 4, 11)  # cross-attention key splits (704 = 11 x 64)
   self_splits: tuple[int, ...] = (1, 3, 6)  # splits of the 384 prefix keys (own rows: last)
   own_splits: tuple[bool, ...] = (False, True)  # the own rows in a program of their own
+  last_merges: tuple[bool, ...] = (False, True)  # split rows merged by the last split, not XLA
   max_blocks: tuple[int, ...] = (64, 128)  # largest key tile per online-softmax step
   interpret: bool = False  # the kernel interpreted (CPU smoke run; times mean nothing)
   out: str | None = None
@@ -103,15 +104,21 @@ def main(a: Args) -> list[dict]:
 
   for warps, stages, block in itertools.product(a.warps, a.stages, a.max_blocks):
     kw = dict(num_warps=warps, num_stages=stages, max_block=block, interpret=a.interpret)
-    for planes, splits, own in itertools.product((True, False), a.self_splits, a.own_splits):
+    for planes, splits, own, last in itertools.product((True, False), a.self_splits,
+                                                       a.own_splits, a.last_merges):
+      if last and splits == 1 and not own:
+        continue  # one program a head: nothing to merge
       rows.append(measure({"shape": "self", "impl": "pallas", "planes": planes,
-                           "k_splits": splits, "own_split": own, **kw},
-                          self_kernel(planes, k_splits=splits, own_split=own, **kw), ref_self,
-                          q0, kp, vp))
-    for splits in a.splits:
-      fn = lambda q, k, v, n, s=splits: da.attend(q, k, v, n, k_splits=s, **kw)
-      rows.append(measure({"shape": "cross", "impl": "pallas", "k_splits": splits, **kw}, fn,
-                          ref_cross, qc, kc, vc, n))
+                           "k_splits": splits, "own_split": own, "last_merge": last, **kw},
+                          self_kernel(planes, k_splits=splits, own_split=own, last_merge=last,
+                                      **kw), ref_self, q0, kp, vp))
+    for splits, last in itertools.product(a.splits, a.last_merges):
+      if last and splits == 1:
+        continue
+      fn = lambda q, k, v, n, s=splits, m=last: da.attend(q, k, v, n, k_splits=s, last_merge=m,
+                                                           **kw)
+      rows.append(measure({"shape": "cross", "impl": "pallas", "k_splits": splits,
+                           "last_merge": last, **kw}, fn, ref_cross, qc, kc, vc, n))
   return rows
 
 

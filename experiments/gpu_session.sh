@@ -2,7 +2,7 @@
 # One device call's worth of GPU benchmarks, most important first; each step starts only if
 # its time budget still fits inside the call. Results: $OUT/results.jsonl (one line a result,
 # each with its bench's fields), logs: $OUT/session.log. With no settings it runs the default
-# variant below, traced, then `bench_dispatch`; the optional probes (PF, TMA, KERNELS,
+# variants below, traced, then `bench_dispatch`; the optional probes (PF, TMA, KERNELS,
 # LOOP_GEMM, VLOG, THUNKS, DECODE, GELU, SEPARATE, MAX_MODES, SERVE, CB_LOG) are off unless
 # set; DISPATCH is on unless DISPATCH=0.
 #   bash experiments/gpu_session.sh [VARIANT ...]   (on the device, with wheels/ carried)
@@ -54,8 +54,11 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # default (KERNELS="tail middle head" runs it). Session 39 (H100): the FFN as one Mosaic
 # kernel (`P ffn=1`) +1.3 ms. Session 40 (H200): the loop's weights prefetched into L2
 # ahead of their GEMMs (`P pf=1`, `l2_prefetch`) +5.9 ms, its bench (PF=1) slower in every
-# placement. The default variant is now `P` alone, traced (`trace_plan.launch` splits the
-# host time before the first kernel; a short call: BENCH_ARGS="--plan_only" DISPATCH=0). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all 1,299
+# placement; the attention's key splits merged by the split that finishes last (`P
+# lmerge=1`, `decode_attention.last_merge`, 120 kernels an Euler step fewer) +4.3 ms with
+# volatile partial loads. The default variants are now `P lmerge=1` (plain loads since) and
+# `P`, traced (`trace_plan.launch` splits the host time before the first kernel; a short
+# call: BENCH_ARGS="--plan_only" DISPATCH=0). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all 1,299
 # buffers against one handed 100 (its first row).
 # XLA's exhaustive Triton tiling search (`xla_gpu_exhaustive_tiling_search=true`) needs a
 # call of its own: after other variants its compile took as long as theirs (30 s) and it
@@ -63,7 +66,7 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # alone (session 33, H200) its process did not finish within 330 s: no serving option.
 if (( $# == 0 )); then
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P"
+  set -- "$P lmerge=1" "$P"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations
@@ -200,9 +203,10 @@ fi
 (( ${THUNKS:-0} >= 1 )) && step 90 python -m experiments.bench_thunks --out "$OUT/results.jsonl"
 (( ${THUNKS:-0} >= 2 )) && with_flags --xla_gpu_enable_command_buffer= -- step 90 \
   python -m experiments.bench_thunks --out "$OUT/results.jsonl"
-# The loop's two attention shapes alone, kernel settings vs XLA (~1.5 min; DECODE=1 runs it).
-(( ${DECODE:-0} )) && step 100 python -m experiments.bench_decode_attention --calls 10 \
-  --warps 4 --out "$OUT/results.jsonl"
+# The loop's two attention shapes alone, kernel settings vs XLA (~1.5 min; DECODE=1 runs it),
+# each split setting merged by XLA and by the last split (`last_merge`).
+(( ${DECODE:-0} )) && step 120 python -m experiments.bench_decode_attention --calls 10 \
+  --warps 4 --stages 2 --out "$OUT/results.jsonl"
 # The FFN up-projection + GELU alone, the Pallas kernel's tilings vs XLA (~40 s; GELU=1 runs it).
 (( ${GELU:-0} )) && step 45 python -m experiments.bench_gelu_gemm --calls 10 --block_k 128 256 \
   --warps 4 --out "$OUT/results.jsonl"

@@ -8,7 +8,8 @@ import sys
 
 import pytest
 
-from experiments import bench_action_kernels, bench_infer, bench_loop_gemm, bench_train, flops
+from experiments import (bench_action_kernels, bench_decode_attention, bench_infer,
+                         bench_loop_gemm, bench_train, flops)
 from wam_jax import configs
 
 
@@ -110,8 +111,25 @@ def test_variant_parsing():
   assert bench_infer.parse_variant("gemm=qkv,o gblocks=32,64,4,6,128")[0] == {
       "action_gemm_kernel": ("qkv", "o"), "action_gemm_blocks": (32, 64, 4, 6, 128)}
   assert bench_infer.parse_variant("gemm=all")[0]["action_gemm_kernel"] == configs.ACTION_GEMMS
+  assert bench_infer.parse_variant("lmerge=1 pf=1")[0] == {
+      "decode_last_merge": True, "action_l2_prefetch": True}
   with pytest.raises(ValueError, match="unknown variant key"):
     bench_infer.parse_variant("unrol=3")
+
+
+def test_decode_bench_rows_agree_with_xla_whichever_merges_the_splits():
+  """`bench_decode_attention` interpreted at the loop's shapes (times mean nothing here):
+  each split setting merged by XLA and by the last split, every kernel row within bf16 of
+  XLA's attention, the two merges equally so."""
+  rows = bench_decode_attention.main(bench_decode_attention.Args(
+      chain=1, calls=1, warps=(4,), stages=(2,), max_blocks=(64,), self_splits=(6,),
+      own_splits=(False,), splits=(11,), interpret=True))
+  kernel = [r for r in rows if r["impl"] == "pallas"]
+  assert [(r["shape"], r["last_merge"]) for r in kernel] == [
+      ("self", False), ("self", True)] * 2 + [("cross", False), ("cross", True)]
+  assert all("error" not in r and 0 < r["max_err"] < 1e-2 for r in kernel)
+  for xla_merge, last in zip(kernel[::2], kernel[1::2]):
+    assert last["max_err"] == xla_merge["max_err"]
 
 
 def test_loop_gemm_bench_agrees_across_layouts_and_kernels():
