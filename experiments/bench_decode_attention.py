@@ -40,6 +40,7 @@ class Args:
   self_splits: tuple[int, ...] = (1, 3, 6)  # splits of the 384 prefix keys (own rows: last)
   own_splits: tuple[bool, ...] = (False, True)  # the own rows in a program of their own
   last_merges: tuple[bool, ...] = (False, True)  # split rows merged by the last split, not XLA
+  planes: tuple[bool, ...] = (True, False)  # self-attention's operands as the loop's planes
   max_blocks: tuple[int, ...] = (64, 128)  # largest key tile per online-softmax step
   interpret: bool = False  # the kernel interpreted (CPU smoke run; times mean nothing)
   out: str | None = None
@@ -104,7 +105,7 @@ def main(a: Args) -> list[dict]:
 
   for warps, stages, block in itertools.product(a.warps, a.stages, a.max_blocks):
     kw = dict(num_warps=warps, num_stages=stages, max_block=block, interpret=a.interpret)
-    for planes, splits, own, last in itertools.product((True, False), a.self_splits,
+    for planes, splits, own, last in itertools.product(a.planes, a.self_splits,
                                                        a.own_splits, a.last_merges):
       if last and splits == 1 and not own:
         continue  # one program a head: nothing to merge

@@ -123,10 +123,10 @@ def test_decode_bench_rows_agree_with_xla_whichever_merges_the_splits():
   XLA's attention, the two merges equally so."""
   rows = bench_decode_attention.main(bench_decode_attention.Args(
       chain=1, calls=1, warps=(4,), stages=(2,), max_blocks=(64,), self_splits=(6,),
-      own_splits=(False,), splits=(11,), interpret=True))
+      own_splits=(False,), splits=(11,), planes=(True,), interpret=True))
   kernel = [r for r in rows if r["impl"] == "pallas"]
   assert [(r["shape"], r["last_merge"]) for r in kernel] == [
-      ("self", False), ("self", True)] * 2 + [("cross", False), ("cross", True)]
+      ("self", False), ("self", True), ("cross", False), ("cross", True)]
   assert all("error" not in r and 0 < r["max_err"] < 1e-2 for r in kernel)
   for xla_merge, last in zip(kernel[::2], kernel[1::2]):
     assert last["max_err"] == xla_merge["max_err"]
