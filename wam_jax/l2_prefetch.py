@@ -4,9 +4,9 @@ Why: at the action loop's 32 rows every GEMM is a weight stream with a fixed cos
 ramp, tail: ~2.5 us each, session 33) during which HBM idles, and the loop's attentions and
 elementwise kernels (~half a layer's time) read few bytes. Every kernel XLA emits waits for
 its predecessor (`griddepcontrol.wait`) before its first load, so no GEMM starts streaming
-early by itself. This kernel issues `cp.async.bulk.prefetch.L2` for whole weights and exits:
-the copies need no shared memory and no completion, so HBM streams them while the kernels
-after it run, and the GEMMs that follow find their weights in (or on their way into) L2.
+early by itself. The idea: this kernel issues `cp.async.bulk.prefetch.L2` for whole weights
+and exits (the copies need no shared memory and no completion), so HBM streams them while
+the kernels after it run and the GEMMs that follow find their weights in L2.
 
 Measured (session 40, H200, jax 0.11.2): it does not pay, so `action_l2_prefetch` is off.
 `bench_loop_gemm`, the loop's six GEMMs a layer (us): XLA 42.2 and 46.8 (first and last of
