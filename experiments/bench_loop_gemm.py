@@ -153,10 +153,11 @@ def layer_pass(fns, x_MI, weights, acts_t: bool = False, o_whole: bool = False, 
   return x_MI
 
 
-def gap(y):
-  """One small kernel: a row RMSNorm of y, kept from fusing with its neighbours."""
+def gap(y, scale=0.0):
+  """One small kernel: a row RMSNorm of y (times 1 + scale), kept from fusing with its
+  neighbours by an optimization barrier."""
   f = y.astype(jnp.float32)
-  f = f * jax.lax.rsqrt(jnp.mean(f * f, axis=-1, keepdims=True) + 1e-6)
+  f = f * jax.lax.rsqrt(jnp.mean(f * f, axis=-1, keepdims=True) + 1e-6) * (1 + scale)
   return jax.lax.optimization_barrier(f.astype(y.dtype))
 
 
@@ -171,15 +172,12 @@ PREFETCH = {
 
 
 def norms_pass(x_MI, weights):
-  """`NORM_KERNELS` RMSNorms a layer, each its own kernel (an optimization barrier between
-  them keeps XLA from fusing them), each with its own scale: what one small elementwise
-  kernel of the loop costs, launch and ramp included."""
+  """`NORM_KERNELS` RMSNorms a layer (`gap`s), each with its own scale: what one small
+  elementwise kernel of the loop costs, launch and ramp included."""
   x = x_MI.astype(jnp.float32)
   for layer in weights:
     for k in range(NORM_KERNELS):
-      scale = layer[2 * (k % len(SHAPES)) + 1][:x.shape[1]]
-      x = x * jax.lax.rsqrt(jnp.mean(x * x, axis=1, keepdims=True) + 1e-6) * (1 + scale)
-      x = jax.lax.optimization_barrier(x)
+      x = gap(x, layer[2 * (k % len(SHAPES)) + 1][:x.shape[1]])
   return x.astype(x_MI.dtype)
 
 

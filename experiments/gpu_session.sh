@@ -58,8 +58,8 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # lmerge=1`, `decode_attention.last_merge`, 120 kernels an Euler step fewer) +4.3 ms with
 # volatile partial loads. The default variants are now `P lmerge=1` (plain loads since) and
 # `P`, traced (`trace_plan.launch` splits the host time before the first kernel; a short
-# call: BENCH_ARGS="--plan_only" DISPATCH=0). `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all 1,299
-# buffers against one handed 100 (its first row).
+# call: BENCH_ARGS="--plan_only" DISPATCH=0). `bench_dispatch` (DISPATCH=1, on by default)
+# times a no-op handed all 1,299 buffers against one handed 100 (its first row).
 # XLA's exhaustive Triton tiling search (`xla_gpu_exhaustive_tiling_search=true`) needs a
 # call of its own: after other variants its compile took as long as theirs (30 s) and it
 # timed +0.8 ms, most likely from the in-process autotuning results of the variants before;

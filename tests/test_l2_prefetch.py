@@ -45,8 +45,7 @@ def _prefetches(jaxpr) -> list[tuple]:
   shapes, in program order (`plgpu.kernel` traces to `mpmd_map`)."""
   found = []
   for eqn in jaxpr.eqns:
-    if eqn.primitive.name in ("mpmd_map", "pallas_call") and "l2_prefetch" in str(
-        eqn.params.get("name", "")):
+    if eqn.primitive.name == "mpmd_map" and eqn.params.get("name") == "l2_prefetch":
       found.append(tuple(tuple(v.aval.shape) for v in eqn.invars[1:]))
     for sub in jax.extend.core.jaxprs_in_params(eqn.params):
       found += _prefetches(sub)

@@ -256,24 +256,22 @@ def _merge_last(o_LK, m_L, s_L, sem_ref, o_parts, m_parts, s_parts, out_ref, int
   Not volatile loads: with them `plan` took 4.3 ms more (H200), most likely as each is
   issued after the one before completes."""
   bi, hi, j = pl.program_id(0), pl.program_id(1), pl.program_id(2)
-  splits, heads = pl.num_programs(2), pl.num_programs(1)
+  splits = o_parts.shape[2]
   o_parts[bi, hi, j] = o_LK
   m_parts[bi, hi, j] = m_L
   s_parts[bi, hi, j] = s_L
   if not interpret:  # programs run one after another when interpreted
     plgpu.debug_barrier()
-  slot = bi * heads + hi
+  slot = bi * o_parts.shape[1] + hi
   last = (plgpu.atomic_add(sem_ref, (slot,), jnp.int32(1)) + 1) % splits == 0
 
   @pl.when(last)
   def _():
     if not interpret:
       plgpu.debug_barrier()
-    n = o_parts.shape[2]
-    out = _merged([o_parts[bi, hi, i] for i in range(n)], [m_parts[bi, hi, i] for i in range(n)],
-                  [s_parts[bi, hi, i] for i in range(n)])
+    out = _merged(*([ref[bi, hi, i] for i in range(splits)] for ref in (o_parts, m_parts, s_parts)))
     out_ref[...] = out.astype(out_ref.dtype)
-    plgpu.atomic_add(sem_ref, (slot,), jnp.int32(-n))
+    plgpu.atomic_add(sem_ref, (slot,), jnp.int32(-splits))
 
 
 @jax.tree_util.register_dataclass
