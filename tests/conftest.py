@@ -6,6 +6,8 @@ import os
 import shutil
 import tempfile
 
+import filelock
+
 # LLVM optimisation barely matters for test-size programs but halves compile time on 2 cores.
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
 # One persistent compilation cache per test run, made by pytest's main process before the
@@ -59,11 +61,21 @@ def rel_err(a, b) -> float:
 
 
 @pytest.fixture(scope="session")
-def embedded_root(tmp_path_factory):
-  """The README main job's embedded dataset (Meta-World demos + generated), built once."""
+def embedded_root(tmp_path_factory, worker_id):
+  """The README main job's embedded dataset (Meta-World demos + generated), built once a test
+  run: under xdist the first worker to need it builds it in the run's shared temp folder
+  while the other waits on a file lock (two builds cost ~70 s of CPU each), then each worker
+  takes a copy of its own (~11 MB), as the tests write caches into it."""
   from experiments import embedded
   cfg = configs.get("tiny")
+  build = lambda root: embedded.build(root, cfg.canvas_height, cfg.canvas_width,
+                                      cfg.latent_channels, cfg.vae_stride, progress=False)
   root = tmp_path_factory.mktemp("embedded")
-  embedded.build(root, cfg.canvas_height, cfg.canvas_width, cfg.latent_channels, cfg.vae_stride,
-                 progress=False)
+  if worker_id == "master":  # one process: no one to share with
+    build(root)
+    return str(root)
+  shared = tmp_path_factory.getbasetemp().parent / "embedded"  # this run's, common to workers
+  with filelock.FileLock(f"{shared}.lock"):
+    build(shared)                                              # a no-op once it is built
+  shutil.copytree(shared, root, dirs_exist_ok=True)
   return str(root)
