@@ -39,7 +39,11 @@ def run(step, state, b):
   return state, losses
 
 
-ref_state, ref_losses = run(train.jit_train_step(loss_cfg), fresh(), batch)
+# Committed to device 0, as a restore places arrays: the one-device restore below then hits
+# this executable instead of compiling its own.
+one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+ref_step = train.jit_train_step(loss_cfg)
+ref_state, ref_losses = run(ref_step, jax.device_put(fresh(), one), jax.device_put(batch, one))
 ref_params = [np.asarray(x) for x in jax.tree.leaves(ref_state.params)]
 out = {"single": ref_losses}
 for shape in ((1, 2, 2), (2, 2, 1)):
@@ -57,7 +61,8 @@ for shape in ((1, 2, 2), (2, 2, 1)):
                      "fc1_shape": list(kernel.shape)}
 
 # Restore the last (data x fsdp) state onto other meshes: bit-identical arrays, new layouts,
-# and the next step's loss equal to continuing on the original mesh.
+# and the next step's loss equal to continuing on the original mesh. One device is the
+# workstation case: placed there without a mesh, it trains with the plain step.
 import tempfile  # noqa: E402
 
 from checkpoints.manager import TrainCheckpointer  # noqa: E402
@@ -68,10 +73,14 @@ ckpt.wait()
 saved = [np.asarray(x) for x in jax.tree.leaves(state)]
 _, cont = step(state, partition.shard(batch, batch_sh), jax.random.key(STEPS))
 out["restore"] = {"continue_loss": float(cont["loss/total"])}
-for shape, devices in (((1, 4, 1), None), ((1, 1, 1), jax.devices()[:1])):
-  mesh = mesh_lib.make_mesh(*shape, devices=devices)
+for shape in ((1, 4, 1), (1, 1, 1)):
   target = fresh()
-  step2, sh2, bsh2 = partition.jit_train_step(target, batch, mesh, loss_cfg=loss_cfg)
+  if shape == (1, 1, 1):
+    step2 = ref_step
+    sh2, bsh2 = (jax.tree.map(lambda _: one, t) for t in (target, batch))
+  else:
+    step2, sh2, bsh2 = partition.jit_train_step(target, batch, mesh_lib.make_mesh(*shape),
+                                                loss_cfg=loss_cfg)
   restored, _ = ckpt.restore(target, shardings=sh2)
   exact = all(np.array_equal(np.asarray(a), b) for a, b in zip(jax.tree.leaves(restored), saved))
   kernel = restored.params["blocks"]["video"]["ffn"]["fc1"]["kernel"].get_value()
