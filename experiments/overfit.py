@@ -1,6 +1,7 @@
 """Overfit the tiny model on one fixed batch, then sample its chunk with the cached action loop.
 
-    python -m experiments.overfit            # ~2 min on 2 CPU cores
+    python -m experiments.overfit            # ~1.5 min on 2 CPU cores
+    python -m experiments.overfit --out r.json --steps 1000   # the result as JSON too
 
 Prints every loss term as it falls (total >= 10x lower by the end) and the RMSE of the
 action loop's chunk against the batch's chunk. It exercises the whole model path: the
@@ -10,7 +11,9 @@ directed MoT train step, Causal Imprint, 4D student, prefill + Euler action loop
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 import jax
@@ -31,6 +34,7 @@ class Args:
   seed: int = 0
   flow_steps: int = 10
   log_every: int = 50
+  out: str = ""               # a JSON file for the result (sweeps, the test); "": none
 
 
 def main(args: Args) -> dict[str, float]:
@@ -60,7 +64,10 @@ def main(args: Args) -> dict[str, float]:
   rms = float(jnp.sqrt(jnp.sum(jnp.square(batch["actions"]) * mask) / jnp.sum(mask)))
   print(f"total loss {first:.3f} -> {last:.4f} ({first / last:.1f}x lower)")
   print(f"action loop ({args.flow_steps} Euler steps): RMSE {rmse:.4f} against chunk RMS {rms:.3f}")
-  return {"loss_first": first, "loss_last": last, "rmse": rmse, "rms": rms}
+  result = {"loss_first": float(first), "loss_last": float(last), "rmse": rmse, "rms": rms}
+  if args.out:
+    Path(args.out).write_text(json.dumps(result, indent=1))
+  return result
 
 
 if __name__ == "__main__":

@@ -4,6 +4,8 @@ model and batch."""
 import atexit
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 
 import filelock
@@ -53,6 +55,19 @@ def tiny_model(tiny_cfg):
 @pytest.fixture(scope="session")
 def tiny_batch(tiny_cfg):
   return jax.tree.map(jnp.asarray, example_batch(tiny_cfg, 4, seed=0))
+
+
+def run_module(*args: str, timeout: float) -> subprocess.CompletedProcess:
+  """`python -m args...` from the repository root at XLA's default LLVM optimisation, for a
+  test that runs one program for many steps: O0 (above) saves compile time but makes the
+  tiny train step ~2.6x slower a step (2 cores, alone: the main job 263 -> 211 s, the
+  overfit 154 -> 93 s, the same losses). The compilation cache is inherited."""
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  flags = os.environ.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
+  r = subprocess.run([sys.executable, "-m", *args], cwd=root, capture_output=True, text=True,
+                     timeout=timeout, env=dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=root))
+  assert r.returncode == 0, f"python -m {' '.join(args)} failed:\n{r.stderr[-4000:]}"
+  return r
 
 
 def rel_err(a, b) -> float:

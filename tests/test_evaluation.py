@@ -1,13 +1,14 @@
 """Closed-loop evaluation: perturbation axes, batched rollouts, RTC prefixes, reports."""
 
 import csv
-import dataclasses
+import json
 import math
 
 import numpy as np
 import pytest
 from flax import nnx
 
+from conftest import run_module
 from envs import closed_loop, metaworld_suite as suite
 from envs.perturb import AXES, Perturbation
 from experiments import evaluate, open_loop, report
@@ -157,11 +158,11 @@ def test_sweep_writes_tables_plots_and_recording(tmp_path):
 
 @pytest.mark.slow
 def test_trained_tiny_model_beats_random_closed_loop(embedded_root, tmp_path):
-  """The README main job end to end: 300 steps on the embedded data, then held-out seeds."""
-  from experiments import train as train_entry
-  exp = dataclasses.replace(train_entry.PRESETS["demo"][1], data_root=embedded_root,
-                            workdir=str(tmp_path / "demo"))
-  r = train_entry.main(exp)
+  """The README main job end to end, as its command runs it: 300 steps on the embedded data,
+  then held-out seeds."""
+  run_module("experiments.train", "demo", "--data-root", embedded_root,
+             "--workdir", str(tmp_path / "demo"), timeout=850)
+  r = json.loads((tmp_path / "demo" / "summary.json").read_text())
   print(f"demo: loss {r['loss_first']:.3f} -> {r['loss_last']:.3f}; closed loop "
         f"{r['closed_loop/success']:.3f} vs random {r['closed_loop/random_success']:.3f}")
   assert r["loss_last"] < 0.4 * r["loss_first"]

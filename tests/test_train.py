@@ -1,3 +1,5 @@
+import json
+
 import chex
 import numpy as np
 import jax
@@ -6,8 +8,7 @@ import optax
 import pytest
 from flax import nnx
 
-from conftest import randomize_heads
-from experiments import overfit
+from conftest import randomize_heads, run_module
 from wam_jax import configs, train
 from wam_jax.batch import example_batch
 from wam_jax.model import WorldActionModel
@@ -76,9 +77,10 @@ def test_train_step_updates_donates_and_never_retraces(state_and_step, tiny_batc
 
 
 @pytest.mark.slow
-def test_tiny_model_overfits_one_batch_and_reproduces_its_chunk():
-  """The README's main job: 500 steps on one batch, then the cached action loop."""
-  r = overfit.main(overfit.Args())
+def test_tiny_model_overfits_one_batch_and_reproduces_its_chunk(tmp_path):
+  """500 steps on one batch, then the cached action loop: `python -m experiments.overfit`."""
+  run_module("experiments.overfit", "--out", str(tmp_path / "r.json"), timeout=800)
+  r = json.loads((tmp_path / "r.json").read_text())
   print(f"overfit: total loss {r['loss_first']:.3f} -> {r['loss_last']:.4f} "
         f"({r['loss_first'] / r['loss_last']:.1f}x); action-loop RMSE {r['rmse']:.4f} "
         f"vs chunk RMS {r['rms']:.3f}")
