@@ -1,4 +1,4 @@
-"""A 2-process CPU run on localhost (jax.distributed, gloo) trains with the 1-process losses."""
+"""A 2-process CPU run on localhost (jax.distributed, gloo) trains with the 1-device losses."""
 
 import json
 import os
@@ -40,7 +40,8 @@ def launch(nproc: int) -> dict:
 
 
 @pytest.mark.slow
-def test_two_processes_match_one():
-  one, two = launch(1), launch(2)
-  assert one["devices"] == 1 and two["devices"] == 2
-  np.testing.assert_allclose(two["losses"], one["losses"], rtol=1e-5)
+def test_two_processes_match_one_device():
+  from tests import multiprocess_check
+  two = launch(2)
+  assert two["devices"] == 2
+  np.testing.assert_allclose(two["losses"], multiprocess_check.reference_losses(), rtol=1e-5)
