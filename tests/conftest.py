@@ -11,7 +11,8 @@ import tempfile
 import filelock
 
 # LLVM optimisation barely matters for test-size programs but halves compile time on 2 cores.
-os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
+FAST_COMPILE = "--xla_backend_optimization_level=0"
+os.environ.setdefault("XLA_FLAGS", FAST_COMPILE)
 # One persistent compilation cache per test run, made by pytest's main process before the
 # xdist workers start, so they and the tests' subprocesses all inherit it:
 # many tests and processes compile the same tiny programs (the train step, each parameter
@@ -63,7 +64,7 @@ def run_module(*args: str, timeout: float) -> subprocess.CompletedProcess:
   tiny train step ~2.6x slower a step (2 cores, alone: the main job 263 -> 211 s, the
   overfit 154 -> 93 s, the same losses). The compilation cache is inherited."""
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  flags = os.environ.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
+  flags = os.environ.get("XLA_FLAGS", "").replace(FAST_COMPILE, "")
   r = subprocess.run([sys.executable, "-m", *args], cwd=root, capture_output=True, text=True,
                      timeout=timeout, env=dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=root))
   assert r.returncode == 0, f"python -m {' '.join(args)} failed:\n{r.stderr[-4000:]}"

@@ -52,7 +52,7 @@ def main(pid: int, nproc: int, port: str):
   distributed.initialize(f"localhost:{port}", nproc, pid)
   assert jax.process_count() == nproc
   state, full = setup()
-  rows = 4 // nproc
+  rows = len(full["actions"]) // nproc
   local = {k: v[pid * rows:(pid + 1) * rows] for k, v in full.items()}
   step, state_sh, batch_sh = partition.jit_train_step(
       state, jax.tree.map(jnp.asarray, full), mesh_lib.make_mesh(1, -1, 1), loss_cfg=LOSS)

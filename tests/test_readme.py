@@ -43,9 +43,10 @@ def test_readme_python_runs_as_written():
   assert np.isfinite(float(ns["loss"])) and np.isfinite(float(ns["metrics"]["loss/total"]))
   assert ns["chunk"].shape == batch["actions"].shape and np.isfinite(ns["chunk"]).all()
   # The parameter counts its comment states are the model's.
-  stated = re.search(r'count_params\("wam-5b"\)\s*#\s*(\{.*?), \.\.\.\}', use).group(1) + "}"
+  comment = re.search(r'count_params\("wam-5b"\)\s*#\s*(\{.*?), \.\.\.\}', use).group(1)
+  stated = ast.literal_eval(comment + "}")
   counts = ns["count_params"]("wam-5b")
-  assert {k: counts[k] for k in ast.literal_eval(stated)} == ast.literal_eval(stated)
+  assert {k: counts[k] for k in stated} == stated
 
   serve = snippet("inference.Planner(")
   exec(compile(serve, "README.md (Planner)", "exec"), ns)
