@@ -70,7 +70,7 @@ def pct(xs, q):
 
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
                 "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits", "max_block",
-                "merge", "lmerge", "own", "fused", "gelu", "norm", "gemm", "gblocks", "rsplits",
+                "merge", "fmerge", "lmerge", "own", "fused", "gelu", "norm", "gemm", "gblocks", "rsplits",
                 "tail", "middle", "head", "ktiling", "kprograms", "ffn", "pf", "xla_*")
 
 
@@ -108,6 +108,8 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["decode_max_block"] = int(value)
     elif key == "merge":  # 1: the Pallas loop merges its key splits in a kernel of its own
       overrides["decode_merge_kernel"] = bool(int(value))
+    elif key == "fmerge":  # 0: XLA merges the splits in two fusions, not one (`merge`)
+      overrides["decode_merge_fused"] = bool(int(value))
     elif key == "lmerge":  # 1: the split that finishes last merges them (`last_merge`)
       overrides["decode_last_merge"] = bool(int(value))
     elif key == "own":  # 1: self-attention's own keys in a kernel program of their own

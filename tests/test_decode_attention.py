@@ -67,6 +67,32 @@ def test_merge_kernel_equals_xla_merge(lengths, how):
                              rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("splits", [2, 6])
+def test_fused_merge_equals_the_merge_by_reductions(splits):
+  """XLA's merge unrolled over the splits (one fusion) against the one written with
+  reductions over the split axis (two), and both against the softmax over all the keys they
+  stand for: split maxima 80 apart, so exp(m_j - max) must neither overflow nor lose the
+  largest split; an empty split (s = 0, m = the masked logit) adds nothing."""
+  b, h, l, d = 1, 3, 32, 16
+  keys = jax.random.normal(jax.random.key(1), (b, h, splits, 8), jnp.float32)
+  logits = keys + 80.0 * jnp.arange(splits)[:, None] * jnp.array([1.0, -1.0])[jnp.arange(splits) % 2][:, None]
+  vals = jax.random.normal(jax.random.key(2), (b, h, splits, 8, d), jnp.float32)
+  m = logits.max(-1)
+  p = jnp.exp(logits - m[..., None])
+  o, s = jnp.einsum("bhjs,bhjsd->bhjd", p, vals), p.sum(-1)
+  o, m, s = (jnp.broadcast_to(x[:, :, :, None], x.shape[:3] + (l,) + x.shape[3:])
+             for x in (o, m, s))
+  m, s = m.at[:, :, 0].set(-0.7 * float(jnp.finfo(jnp.float32).max)), s.at[:, :, 0].set(0.0)
+  o = o.at[:, :, 0].set(0.0)
+  fused = decode_attention.merge(o, m, s, jnp.float32)
+  two = decode_attention.merge(o, m, s, jnp.float32, fused=False)
+  np.testing.assert_allclose(fused, two, rtol=1e-6, atol=1e-6)
+  w = jax.nn.softmax(logits[:, :, 1:].reshape(b, h, -1), axis=-1)
+  want = jnp.einsum("bhs,bhsd->bhd", w, vals[:, :, 1:].reshape(b, h, -1, d))
+  np.testing.assert_allclose(fused, jnp.broadcast_to(want[:, None], (b, l, h, d)),
+                             rtol=1e-5, atol=1e-5)
+
+
 SPLITS = [(1, False, "xla"), (3, False, "xla"), (1, True, "xla"), (3, True, "merge_kernel"),
           (3, False, "last_merge"), (3, True, "last_merge")]
 
@@ -194,10 +220,11 @@ def test_pallas_action_loop_carries_no_kv_slots():
   assert base.action_kv_slots and slot_ops("xla")[1]
 
 
-def test_last_merge_lowers_for_an_h100_as_one_kernel_without_a_device():
+def test_merges_lower_for_an_h100_to_their_kernel_counts_without_a_device():
   """Deviceless (H100 target): the cross-attention shape with 11 key splits is four kernels
-  with XLA's merge and one with `last_merge` (its semaphores a literal of the program, no
-  broadcast or iota kernel to make them)."""
+  with XLA's merge by reductions, two with it unrolled (the fused merge, the default: the
+  attention and one loop fusion) and one with `last_merge` (its semaphores a literal of the program, no broadcast or iota
+  kernel to make them)."""
   pytest.importorskip("jax_plugins.xla_cuda12", reason="deviceless lowering needs jax-cuda12-plugin")
   script = textwrap.dedent("""
       import jax, jax.numpy as jnp
@@ -206,8 +233,8 @@ def test_last_merge_lowers_for_an_h100_as_one_kernel_without_a_device():
       sh = jax.sharding.NamedSharding(kernel_count.gpu_mesh("h100"), jax.sharding.PartitionSpec())
       S = lambda s, d=jnp.bfloat16: jax.ShapeDtypeStruct(s, d, sharding=sh)
       counts = []
-      for last in (False, True):
-        f = lambda q, k, v, n: da.attend(q, k, v, n, k_splits=11, last_merge=last)
+      for how in ({"merge_fused": False}, {}, {"last_merge": True}):
+        f = lambda q, k, v, n: da.attend(q, k, v, n, k_splits=11, **how)
         t = jax.jit(f).lower(S((1, 32, 8, 128)), S((1, 704, 8, 128)), S((1, 704, 8, 128)),
                              S((1,), jnp.int32)).compile().as_text()
         entry = t[t.index("ENTRY"):]
@@ -216,4 +243,4 @@ def test_last_merge_lowers_for_an_h100_as_one_kernel_without_a_device():
   """)
   out = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True,
                        text=True, timeout=300, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
-  assert ast.literal_eval(out.stdout.strip().splitlines()[-1]) == (4, 1)
+  assert ast.literal_eval(out.stdout.strip().splitlines()[-1]) == (4, 2, 1)

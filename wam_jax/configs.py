@@ -77,11 +77,15 @@ class ModelConfig:
   action_attention_impl: str | None = None
   # The Pallas kernel's key splits (self-attention's cached prefix, cross-attention's
   # context) and largest key tile: at batch 1 a (head) program per SM leaves most of an
-  # H100's 132 idle (24 self, 8 cross heads); splits are merged in XLA (2 fusions) or, with
+  # H100's 132 idle (24 self, 8 cross heads); splits are merged in XLA or, with
   # `decode_merge_kernel`, in one more Pallas kernel (H200, session 28: `plan` 2.3 ms slower).
   decode_splits: tuple[int, int] = (1, 1)
   decode_max_block: int = 64
   decode_merge_kernel: bool = False
+  # XLA's merge written unrolled over the splits, elementwise only: one loop fusion an
+  # attention (deviceless, H100 target: 552 kernels an Euler step against 612). False: with
+  # reductions over the split axis, a weights fusion and a weighted-sum fusion.
+  decode_merge_fused: bool = True
   # The splits merged in the attention kernel itself, by the split that finishes last (a
   # semaphore a head): no merge kernel at all (deviceless: 492 kernels an Euler step against
   # 612). H200, `bench_infer` key `lmerge=1`: partials read by volatile loads (session 40)
@@ -264,7 +268,7 @@ class ModelConfig:
     attention."""
     return {"k_splits": self.decode_splits[which], "max_block": self.decode_max_block,
             "merge_kernel": self.decode_merge_kernel, "last_merge": self.decode_last_merge,
-            "own_split": self.decode_own_split}
+            "merge_fused": self.decode_merge_fused, "own_split": self.decode_own_split}
 
   @property
   def action_kv_slots(self) -> bool:

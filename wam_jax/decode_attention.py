@@ -221,13 +221,13 @@ def _kernel(*refs, num_sets, masked, rotary, q_norm, k_norm, scale, max_block, s
 
 
 def _merged(o, m, s):
-  """[L, K] fp32: the splits' unnormalised partials (lists of J [L, K] / [L] tiles, loaded
-  by the caller) weighted by exp(m_j - max_j m_j)."""
+  """[..., L, K] fp32: the splits' unnormalised partials (lists of J [..., L, K] / [..., L]
+  tiles, loaded by the caller) weighted by exp(m_j - max_j m_j)."""
   top_L = functools.reduce(jnp.maximum, m)
   w = [jnp.exp(m_j - top_L) for m_j in m]
-  acc_LK = sum(o_j * w_j[:, None] for o_j, w_j in zip(o, w))
+  acc_LK = sum(o_j * w_j[..., None] for o_j, w_j in zip(o, w))
   den_L = sum(s_j * w_j for s_j, w_j in zip(s, w))
-  return acc_LK / jnp.maximum(den_L, 1e-30)[:, None]
+  return acc_LK / jnp.maximum(den_L, 1e-30)[..., None]
 
 
 def _merge_kernel(o_ref, m_ref, s_ref, out_ref, *, splits):
@@ -291,9 +291,17 @@ class Partials:
     return merge(self.o, self.m, self.s, dtype)
 
 
-def merge(o_BHJLK, m_BHJL, s_BHJL, dtype, *, kernel: bool = False, interpret: bool = False):
-  """The key splits' partials -> [B, L, H, K]: in XLA (a weights fusion, then the weighted
-  sum with its transpose: two kernels) or as one Pallas kernel writing [B, L, H, K] directly."""
+def merge(o_BHJLK, m_BHJL, s_BHJL, dtype, *, kernel: bool = False, fused: bool = True,
+          interpret: bool = False):
+  """The key splits' partials -> [B, L, H, K]: in XLA or as one Pallas kernel writing
+  [B, L, H, K] directly. XLA's `fused` merge is unrolled over the J splits, elementwise ops
+  only (each output element recomputes its J weights): one loop fusion. Written with
+  reductions over the split axis (`fused=False`) it is two: the weights, then the weighted
+  sum with its transpose."""
+  if not kernel and fused:
+    j = o_BHJLK.shape[2]
+    o, m, s = ([x[:, :, i] for i in range(j)] for x in (o_BHJLK, m_BHJL, s_BHJL))
+    return _merged(o, m, s).transpose(0, 2, 1, 3).astype(dtype)
   if not kernel:
     w_BHJL = jnp.exp(m_BHJL - m_BHJL.max(axis=2, keepdims=True))
     o_BHLK = (o_BHJLK * w_BHJL[..., None]).sum(2) / jnp.maximum(
@@ -313,7 +321,7 @@ def merge(o_BHJLK, m_BHJL, s_BHJL, dtype, *, kernel: bool = False, interpret: bo
 def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_kv=None, *,
            rope=None, k_splits: int = 1, max_block: int = 64, num_warps: int = 4,
            num_stages: int = 2, merge_kernel: bool = False, last_merge: bool = False,
-           own_split: bool = False,
+           merge_fused: bool = True, own_split: bool = False,
            q_norm: RowNorm | None = None, k_norm: RowNorm | None = None,
            partials: bool = False, interpret: bool = False) -> jax.Array | Partials:
   """softmax(q k^T / sqrt(K)) v over the first `kv_lengths_B` keys (all if None), and over
@@ -325,7 +333,8 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   is no kernel of its own; the first set's keys are taken as already rotated (the cache).
 
   A row with no valid key returns zeros (XLA's masked softmax would return the mean of v).
-  `merge_kernel`: merge the key splits in a second Pallas kernel instead of XLA's two.
+  `merge_kernel`: merge the key splits in a second Pallas kernel instead of in XLA
+  (`merge_fused`: one fusion, else two; see `merge`).
   `last_merge`: merge them in this kernel, by the split that finishes last.
   `own_split`: each later key set is a split of its own, not the last split's second task.
   `q_norm` / `k_norm`: q / the `extra_kv` keys come unnormed and are normed on chip.
@@ -404,4 +413,4 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
     return outs[-1]
   if partials:
     return Partials(*outs)
-  return merge(*outs, dtype, kernel=merge_kernel, interpret=interpret)
+  return merge(*outs, dtype, kernel=merge_kernel, fused=merge_fused, interpret=interpret)
