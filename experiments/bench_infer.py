@@ -10,7 +10,8 @@ variant is compiled and timed against the same weights. A variant is space-separ
 layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
 `instruction` (prefill with the episode's cached instruction K/V), `batch` (B copies of the
 observation: what a batching server's call of B episodes costs), `stage` (`plan` on inputs
-staged into kept buffers: `Planner(stage_inputs=True)`), `pack`
+staged into kept buffers: `Planner(stage_inputs=True)`), `direct` (with `--plan_only`:
+also `plan` through its runtime executable alone, interleaved with jit: `direct_runner`), `pack`
 (`Planner(pack_weights=...)`: `vectors`, the Planner's default and so every variant's
 without `pack`, `none`, `layers`, `stack`, `small` or `norms`), `keep` (comma-separated
 weight-path patterns that stay whole: `pack_keep`), `loop_impl` (the config's
@@ -68,7 +69,7 @@ def pct(xs, q):
   return round(1e3 * float(np.percentile(xs, q)), 2)
 
 
-VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
+VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage", "direct",
                 "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits", "max_block",
                 "merge", "fmerge", "lmerge", "own", "fused", "gelu", "norm", "gemm", "gblocks", "rsplits",
                 "tail", "middle", "head", "ktiling", "kprograms", "ffn", "pf", "xla_*")
@@ -77,7 +78,7 @@ VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instructio
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
   """"serve=1 unroll=30 xla_flag=v" -> (config overrides, layout options, compiler options)."""
   overrides, layout, options = {}, {"serve": False, "fuse": True, "unstack": True,
-                                    "instruction": False, "stage": False,
+                                    "instruction": False, "stage": False, "direct": False,
                                     "pack": inference.DEFAULT_PACKING,
                                     "keep": (), "batch": 1}, {}
   for item in text.split():
@@ -88,7 +89,7 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["inference_unroll"] = int(value)
     elif key == "flow_unroll":
       overrides["flow_unroll"] = bool(int(value))
-    elif key in ("serve", "fuse", "unstack", "instruction", "stage"):
+    elif key in ("serve", "fuse", "unstack", "instruction", "stage", "direct"):
       layout[key] = bool(int(value))
     elif key == "pack":  # `Planner(pack_weights=...)`: `inference.PACKINGS`
       layout[key] = value
@@ -196,6 +197,26 @@ def plan_runner(planner, plan_c, w, ins):
   return lambda obs, key: plan_c(w, obs, ins, key, None, n0)
 
 
+def direct_runner(plan_c, w, ins):
+  """`run(obs, key)` through `plan`'s runtime executable alone, past jax's per-argument
+  checks and output handling (variant key `direct`): the weights it keeps are picked once,
+  the call's observation and key each call. What a direct `plan` call would save of the host
+  time before the first kernel (`bench_dispatch`'s no-op: ~2.1 us a buffer on an H100 in
+  all). Private jax API (`MeshExecutable._kept_var_idx`, `xla_executable.execute_sharded`,
+  a key's `_base_array`), a measurement only; one device, no donation."""
+  ex = plan_c._executable
+  kept, run = sorted(ex._kept_var_idx), ex.xla_executable.execute_sharded
+  kept_w = [w[i] for i in kept if i < len(w)]
+  rest = [i - len(w) for i in kept if i >= len(w)]
+  n0 = jnp.int32(0)
+  base = lambda x: x._base_array if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+
+  def call(obs, key):
+    flat = jax.tree.leaves((obs, ins, key, None, n0))
+    return run(kept_w + [base(flat[i]) for i in rest]).disassemble_into_single_device_arrays()[0][0]
+  return call
+
+
 def time_plan(run, obs, key) -> tuple[float, float]:
   """`plan` (prefill + loop as one program: one dispatch instead of two) on fresh observation
   buffers, then again on the same ones: only the output's (and maybe the temp's) address can
@@ -205,18 +226,28 @@ def time_plan(run, obs, key) -> tuple[float, float]:
   return t1 - t0, time.perf_counter() - t1
 
 
-def time_plan_only(a: Args, run, plan_c, obs_pair, row: dict) -> dict:
+def time_plan_only(a: Args, run, plan_c, obs_pair, row: dict, direct=None) -> dict:
   """`plan` alone: its p50/p99 on alternating observations, on the same ones, and its chunk
-  on the full run's noise key (for `actions_rel_err_vs_first`: the first variant's chunk)."""
+  on the full run's noise key (for `actions_rel_err_vs_first`: the first variant's chunk);
+  with `direct` (`direct_runner`) also that path's p50/p99 against jit's, interleaved, and
+  the largest difference of their chunks (0 expected: one executable)."""
   obs, obs2 = obs_pair
   key = jax.random.key
   t_plan, t_replan = np.array([time_plan(run, obs if i % 2 else obs2, key(i))
                                for i in range(a.calls + 5)][5:]).T
   got = [np.asarray(run(o, key(0)), np.float32) for o in obs_pair]
-  return {**row, "plan_only": True, "plan_ms_p50": pct(t_plan, 50),
-          "plan_ms_p99": pct(t_plan, 99), "plan_same_obs_ms_p50": pct(t_replan, 50),
-          "plan_obs_change_rel": rel(*got), "hlo_plan": trace_summary.hlo_stats(plan_c),
-          "actions": got[0]}
+  res = {**row, "plan_only": True, "plan_ms_p50": pct(t_plan, 50),
+         "plan_ms_p99": pct(t_plan, 99), "plan_same_obs_ms_p50": pct(t_replan, 50),
+         "plan_obs_change_rel": rel(*got), "hlo_plan": trace_summary.hlo_stats(plan_c),
+         "actions": got[0]}
+  if direct is not None:  # the same executable called both ways, interleaved
+    pairs = np.array([(time_plan(run, o, key(i))[0], time_plan(direct, o, key(i))[0])
+                      for i, o in enumerate([obs, obs2] * ((a.calls + 5) // 2 + 1))][5:]).T
+    res.update(plan_jit_interleaved_ms_p50=pct(pairs[0], 50),
+               plan_direct_ms_p50=pct(pairs[1], 50), plan_direct_ms_p99=pct(pairs[1], 99),
+               direct_max_abs_diff=float(max(np.abs(np.asarray(direct(o, key(0)), np.float32)
+                                                    - g).max() for o, g in zip(obs_pair, got))))
+  return res
 
 
 def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | None) -> dict:
@@ -235,7 +266,8 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
          "batch": layout["batch"], "packing": layout["pack"], "weight_buffers": len(w),
          **floors(a, vcfg, layout), "compile_plan_s": round(c_plan, 1)}
   if a.plan_only:
-    return time_plan_only(a, run, plan_c, obs_pair, row)
+    direct = direct_runner(plan_c, w, ins) if layout["direct"] else None
+    return time_plan_only(a, run, plan_c, obs_pair, row, direct)
   pre_c, c_pre = aot(planner._prefill, w, obs, ins)
   cache = pre_c(w, obs, ins)
   samp_c, c_samp = aot(planner._sample, w, cache, key(0), None, n0)

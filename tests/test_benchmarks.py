@@ -52,7 +52,8 @@ def test_bench_scripts_run_on_tiny(tmp_path):
                                                       "serve=1 instruction=1 stage=1",
                                                       "serve=1 instruction=1 batch=3",
                                                       "serve=1 instruction=1 pack=stack",
-                                                      "serve=1 instruction=1 pack=none"),
+                                                      "serve=1 instruction=1 pack=none",
+                                                      "serve=1 instruction=1 direct=1"),
                                             plan_only=True))
   for p, full in zip(plans, (rows[2], rows[0])):
     assert p["plan_only"] and p["plan_ms_p50"] > 0 and "loop_ms_p50" not in p
@@ -67,6 +68,9 @@ def test_bench_scripts_run_on_tiny(tmp_path):
   assert plans[5]["weight_buffers"] > plans[0]["weight_buffers"] > plans[4]["weight_buffers"]
   assert plans[4]["actions_rel_err_vs_first"] < 1e-6
   assert plans[5]["actions_rel_err_vs_first"] < 1e-6
+  # `plan` through its runtime executable alone: the same chunk, bit for bit.
+  assert plans[6]["direct_max_abs_diff"] == 0.0 and plans[6]["plan_direct_ms_p50"] > 0
+  assert plans[6]["actions_rel_err_vs_first"] < 1e-6
   # Three episodes in one call (a batching server's): its floor is the batch's, and its
   # chunks are not compared with batch 1's (other noise).
   assert plans[3]["batch"] == 3 and plans[3]["plan_ms_p50"] > 0
@@ -77,15 +81,15 @@ def test_variant_parsing():
   assert bench_infer.parse_variant("unroll=30 flow_unroll=1 xla_gpu_graph_min_graph_size=1") == (
       {"inference_unroll": 30, "flow_unroll": True},
       {"serve": False, "fuse": True, "unstack": True, "instruction": False, "stage": False,
-       "pack": "vectors", "keep": (), "batch": 1}, {"xla_gpu_graph_min_graph_size": "1"})
+       "direct": False, "pack": "vectors", "keep": (), "batch": 1}, {"xla_gpu_graph_min_graph_size": "1"})
   assert bench_infer.parse_variant("serve=1 fuse=0 instruction=1 loop_impl=xla")[:2] == (
       {"action_attention_impl": "xla"},
       {"serve": True, "fuse": False, "unstack": True, "instruction": True, "stage": False,
-       "pack": "vectors", "keep": (), "batch": 1})
+       "direct": False, "pack": "vectors", "keep": (), "batch": 1})
   assert bench_infer.parse_variant("serve=1 stage=1 own=1")[:2] == (
       {"decode_own_split": True},
       {"serve": True, "fuse": True, "unstack": True, "instruction": False, "stage": True,
-       "pack": "vectors", "keep": (), "batch": 1})
+       "direct": False, "pack": "vectors", "keep": (), "batch": 1})
   assert bench_infer.parse_variant("serve=1 batch=8")[1]["batch"] == 8
   assert bench_infer.parse_variant("serve=1 pack=norms")[1]["pack"] == "norms"
   assert bench_infer.parse_variant("serve=1 pack=stack keep=*/bias,a/b")[1]["keep"] == (
@@ -113,6 +117,8 @@ def test_variant_parsing():
   assert bench_infer.parse_variant("gemm=all")[0]["action_gemm_kernel"] == configs.ACTION_GEMMS
   assert bench_infer.parse_variant("lmerge=1 pf=1")[0] == {
       "decode_last_merge": True, "action_l2_prefetch": True}
+  overrides, layout, _ = bench_infer.parse_variant("fmerge=0 direct=1")
+  assert overrides == {"decode_merge_fused": False} and layout["direct"]
   with pytest.raises(ValueError, match="unknown variant key"):
     bench_infer.parse_variant("unrol=3")
 
