@@ -11,7 +11,8 @@ layout: per-layer, fused weights), `fuse` (0: serve without fused projections),
 `instruction` (prefill with the episode's cached instruction K/V), `batch` (B copies of the
 observation: what a batching server's call of B episodes costs), `stage` (`plan` on inputs
 staged into kept buffers: `Planner(stage_inputs=True)`), `direct` (with `--plan_only`:
-also `plan` through its runtime executable alone, interleaved with jit: `direct_runner`), `pack`
+also `Planner.plan`, which calls its runtime executable directly, interleaved with jit's
+call: `direct_call`; one more compile), `pack`
 (`Planner(pack_weights=...)`: `vectors`, the Planner's default and so every variant's
 without `pack`, `none`, `layers`, `stack`, `small` or `norms`), `keep` (comma-separated
 weight-path patterns that stay whole: `pack_keep`), `loop_impl` (the config's
@@ -197,26 +198,6 @@ def plan_runner(planner, plan_c, w, ins):
   return lambda obs, key: plan_c(w, obs, ins, key, None, n0)
 
 
-def direct_runner(plan_c, w, ins):
-  """`run(obs, key)` through `plan`'s runtime executable alone, past jax's per-argument
-  checks and output handling (variant key `direct`): the weights it keeps are picked once,
-  the call's observation and key each call. What a direct `plan` call would save of the host
-  time before the first kernel (`bench_dispatch`'s no-op: ~2.1 us a buffer on an H100 in
-  all). Private jax API (`MeshExecutable._kept_var_idx`, `xla_executable.execute_sharded`,
-  a key's `_base_array`), a measurement only; one device, no donation."""
-  ex = plan_c._executable
-  kept, run = sorted(ex._kept_var_idx), ex.xla_executable.execute_sharded
-  kept_w = [w[i] for i in kept if i < len(w)]
-  rest = [i - len(w) for i in kept if i >= len(w)]
-  n0 = jnp.int32(0)
-  base = lambda x: x._base_array if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
-
-  def call(obs, key):
-    flat = jax.tree.leaves((obs, ins, key, None, n0))
-    return run(kept_w + [base(flat[i]) for i in rest]).disassemble_into_single_device_arrays()[0][0]
-  return call
-
-
 def time_plan(run, obs, key) -> tuple[float, float]:
   """`plan` (prefill + loop as one program: one dispatch instead of two) on fresh observation
   buffers, then again on the same ones: only the output's (and maybe the temp's) address can
@@ -229,8 +210,9 @@ def time_plan(run, obs, key) -> tuple[float, float]:
 def time_plan_only(a: Args, run, plan_c, obs_pair, row: dict, direct=None) -> dict:
   """`plan` alone: its p50/p99 on alternating observations, on the same ones, and its chunk
   on the full run's noise key (for `actions_rel_err_vs_first`: the first variant's chunk);
-  with `direct` (`direct_runner`) also that path's p50/p99 against jit's, interleaved, and
-  the largest difference of their chunks (0 expected: one executable)."""
+  with `direct` (`Planner.plan`, its runtime executable called directly: `direct_call`)
+  also that path's p50/p99 against jit's, interleaved, and the largest difference of their
+  chunks (0 expected: the same program)."""
   obs, obs2 = obs_pair
   key = jax.random.key
   t_plan, t_replan = np.array([time_plan(run, obs if i % 2 else obs2, key(i))
@@ -240,7 +222,7 @@ def time_plan_only(a: Args, run, plan_c, obs_pair, row: dict, direct=None) -> di
          "plan_ms_p99": pct(t_plan, 99), "plan_same_obs_ms_p50": pct(t_replan, 50),
          "plan_obs_change_rel": rel(*got), "hlo_plan": trace_summary.hlo_stats(plan_c),
          "actions": got[0]}
-  if direct is not None:  # the same executable called both ways, interleaved
+  if direct is not None:  # the same program called both ways, interleaved
     pairs = np.array([(time_plan(run, o, key(i))[0], time_plan(direct, o, key(i))[0])
                       for i, o in enumerate([obs, obs2] * ((a.calls + 5) // 2 + 1))][5:]).T
     res.update(plan_jit_interleaved_ms_p50=pct(pairs[0], 50),
@@ -266,8 +248,11 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
          "batch": layout["batch"], "packing": layout["pack"], "weight_buffers": len(w),
          **floors(a, vcfg, layout), "compile_plan_s": round(c_plan, 1)}
   if a.plan_only:
-    direct = direct_runner(plan_c, w, ins) if layout["direct"] else None
-    return time_plan_only(a, run, plan_c, obs_pair, row, direct)
+    direct = (lambda o, k: planner.plan(o, k, ins)) if layout["direct"] else None
+    res = time_plan_only(a, run, plan_c, obs_pair, row, direct)
+    if direct is not None:
+      res.update(direct_why_not=planner.direct.why_not, direct_calls=planner.direct.direct_calls)
+    return res
   pre_c, c_pre = aot(planner._prefill, w, obs, ins)
   cache = pre_c(w, obs, ins)
   samp_c, c_samp = aot(planner._sample, w, cache, key(0), None, n0)

@@ -68,8 +68,9 @@ def test_bench_scripts_run_on_tiny(tmp_path):
   assert plans[5]["weight_buffers"] > plans[0]["weight_buffers"] > plans[4]["weight_buffers"]
   assert plans[4]["actions_rel_err_vs_first"] < 1e-6
   assert plans[5]["actions_rel_err_vs_first"] < 1e-6
-  # `plan` through its runtime executable alone: the same chunk, bit for bit.
+  # `Planner.plan` calling its runtime executable directly: the same chunk, bit for bit.
   assert plans[6]["direct_max_abs_diff"] == 0.0 and plans[6]["plan_direct_ms_p50"] > 0
+  assert plans[6]["direct_why_not"] is None and plans[6]["direct_calls"] > 0
   assert plans[6]["actions_rel_err_vs_first"] < 1e-6
   # Three episodes in one call (a batching server's): its floor is the batch's, and its
   # chunks are not compared with batch 1's (other noise).

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from wam_jax import blocks, serving
+from wam_jax import blocks, direct_call, serving
 from wam_jax.model import WorldActionModel
 from wam_jax.weight_pack import WeightPack
 
@@ -122,6 +122,10 @@ class Planner:
   moved (`CommandBufferThunk`); fresh input buffers each call would re-record the graphs
   that read them. One more small program per call; no faster (H200, session 28: +1.3 ms).
 
+  `direct` (the default): `plan` calls its runtime executable directly once its first call
+  of a signature has checked it against jax's (`direct_call`): the weights' per-call host
+  checks are skipped (H100, session 43: 29.99 ms a `plan` against 30.86 through jax).
+
   `pack_weights`: the weights as fewer buffers (`weight_pack`), for the runtime's host time
   per argument buffer and call. "vectors" (the default): the biases, norm scales and
   modulation tables stacked per shape and dtype, the GEMM matrices and `STACK_KEEP` whole:
@@ -144,7 +148,8 @@ class Planner:
 
   def __init__(self, model: WorldActionModel, num_steps: int = 10, prepare: bool = True,
                compiler_options: Mapping[str, object] | None = None, stage_inputs: bool = False,
-               pack_weights: str = DEFAULT_PACKING, pack_keep: Sequence[str] = ()):
+               pack_weights: str = DEFAULT_PACKING, pack_keep: Sequence[str] = (),
+               direct: bool = True):
     if prepare and not serving.is_prepared(model):
       model = serving.prepare(model)
     graphdef, params = nnx.split(model)
@@ -177,6 +182,7 @@ class Planner:
                                                        num_steps=num_steps, unpack=unpack))
     self._plan = jit(lambda w, o, i, r, x, n: plan_fn(graphdef, w, o, i, r, x, n,
                                                       num_steps=num_steps, unpack=unpack))
+    self.direct = direct_call.DirectCall(self._plan) if direct else None
     self.stage_inputs, self._staged = stage_inputs, None
     self._stage = jax.jit(_copy_into, donate_argnums=0)
     self._plan_staged = jit(
@@ -201,8 +207,9 @@ class Planner:
     if self.stage_inputs:
       return self._plan_staged(self.leaves, self.stage(observation, rng, prefix, prefix_len),
                                _maybe_dict(instruction), str(jax.random.key_impl(rng)))
-    return self._plan(self.leaves, dict(observation), _maybe_dict(instruction), rng, prefix,
-                      jnp.asarray(prefix_len, jnp.int32))
+    plan = self._plan if self.direct is None else self.direct
+    return plan(self.leaves, dict(observation), _maybe_dict(instruction), rng, prefix,
+                jnp.asarray(prefix_len, jnp.int32))
 
   def stage(self, observation, rng: jax.Array, prefix=None, prefix_len=0) -> dict:
     """The call's inputs copied into the kept buffers (new ones when a shape or dtype
