@@ -57,7 +57,10 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # placement; the attention's key splits merged by the split that finishes last (`P
 # lmerge=1`, `decode_attention.last_merge`, 120 kernels an Euler step fewer) +4.3 ms with
 # volatile partial loads; session 42 (H200): +1.2 with plain loads; (H100, one process)
-# `P own=1` +0.5, `splits=3,11 own=1` +0.4, `P xla_gpu_enable_cublaslt=true` +0.2. The
+# `P own=1` +0.5, `splits=3,11 own=1` +0.4, `P xla_gpu_enable_cublaslt=true` +0.2. Session
+# 43 (H100): the split merge as one fusion (`P` now; `P fmerge=0` the old two) -0.45 ms,
+# `plan` calling its runtime executable directly (`P direct=1`: jit against `Planner.plan`,
+# interleaved) -0.87 ms; `splits=4,11` +1.1, `splits=6,8` +0.6. The
 # default variant is now `P` alone, traced (`trace_plan.launch` splits the host time before
 # the first kernel; a short call: BENCH_ARGS="--plan_only" DISPATCH=0). `bench_dispatch`
 # (DISPATCH=1, on by default) times a no-op handed all 1,299 buffers against one handed 100

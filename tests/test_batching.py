@@ -94,7 +94,7 @@ def test_a_partial_batch_is_padded_and_rows_still_match(policy, observations):
   alone = [np.asarray(policy.planner.plan(**r)) for r in requests]
   with PlanBatcher(policy.planner, max_batch=4, wait_ms=1000) as batcher:
     batcher.warm_up(requests[0])
-    compiled = batcher._join._cache_size(), policy.planner._plan._cache_size()
+    compiled = batcher._join._cache_size(), policy.planner.plan_programs
     out = [None] * 3
     threads = [threading.Thread(target=lambda i=i: out.__setitem__(i, batcher.plan(requests[i])))
                for i in range(3)]
@@ -102,7 +102,7 @@ def test_a_partial_batch_is_padded_and_rows_still_match(policy, observations):
       t.start()
     for t in threads:
       t.join(timeout=300)
-    assert (batcher._join._cache_size(), policy.planner._plan._cache_size()) == compiled
+    assert (batcher._join._cache_size(), policy.planner.plan_programs) == compiled
     assert compiled[0] == 4  # joins for sizes 2 and 4: instruction K/V, and the rest
   for (chunk, timing), a in zip(out, alone):
     assert (timing.batch, timing.padded_to) == (3, 4)

@@ -1,9 +1,9 @@
 """`direct_call.DirectCall`: the runtime executable called directly equals jax's call, and
 falls back to it where it cannot be used."""
 
-import numpy as np
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from wam_jax import configs, direct_call, inference
@@ -45,8 +45,10 @@ def test_direct_call_follows_signatures_and_weights():
   call(w2, *args(2))
   assert call.direct_calls == 3
   host = ({"a": np.ones((4, 2), np.float32)}, jax.random.key(2), np.float32(2.0))
-  np.testing.assert_array_equal(call(w2, *host)["y"], got["y"])  # numpy: through jit
-  assert call.direct_calls == 3
+  for calls in (4, 5):  # numpy: put on the weights' device, then the same program
+    np.testing.assert_array_equal(call(w2, *host)["y"], got["y"])
+    assert call.direct_calls == calls
+  assert call.num_programs == 2 and call.why_not is None  # n = 1 and 2
 
 
 def test_direct_call_falls_back_on_effects():

@@ -131,7 +131,7 @@ def test_rtc_prefix_continues_the_previous_chunk(tiny_policy_parts):
   k, d = 5, 3
   policy = _policy(tiny_policy_parts, prefix_len=d)
   ep = closed_loop.run(make, spec, policy, replan_every=k, max_steps=15, record=True)[0]
-  assert policy.planner._plan._cache_size() == 1  # prefix lengths 0 and 3: one compiled call
+  assert policy.planner.plan_programs == 1  # prefix lengths 0 and 3: one compiled call
   assert len(ep.chunks) == 3 and ep.views["corner"].shape[0] == 15
   for prev, new in zip(ep.chunks, ep.chunks[1:]):
     np.testing.assert_allclose(new[:d], prev[k:k + d], atol=1e-5)   # held, then executed

@@ -130,4 +130,4 @@ def test_fused_planner_is_traced_once_and_matches():
   got = planner.plan(obs, jax.random.key(4))
   np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-4)
   planner.plan(observation(example_batch(model.config, 1, seed=3)), jax.random.key(5))
-  assert planner._plan._cache_size() == 1
+  assert planner.plan_programs == 1

@@ -184,7 +184,8 @@ def test_planner_plans_in_one_call_what_prefill_and_sample_give(tiny_model, tiny
   assert rel_err(moved, out) > 1e-3
   two = planner.sample(planner.prefill(obs, ins), jax.random.key(5), prefix, 3)
   assert rel_err(two, out) < 1e-6
-  assert planner._plan._cache_size() == 1
+  # One program for all these calls, called directly after the first (`direct_call`).
+  assert planner.direct.num_programs == 1 and planner.direct.why_not is None
 
 
 def test_staged_planner_keeps_its_input_buffers_and_plans_the_same(tiny_model, tiny_batch):

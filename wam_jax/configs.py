@@ -83,8 +83,9 @@ class ModelConfig:
   decode_max_block: int = 64
   decode_merge_kernel: bool = False
   # XLA's merge written unrolled over the splits, elementwise only: one loop fusion an
-  # attention (deviceless, H100 target: 552 kernels an Euler step against 612). False: with
-  # reductions over the split axis, a weights fusion and a weighted-sum fusion.
+  # attention (deviceless, H100 target: 552 kernels an Euler step against 612; H100, session
+  # 43: `plan` 0.45 ms faster). False: with reductions over the split axis, a weights fusion
+  # and a weighted-sum fusion.
   decode_merge_fused: bool = True
   # The splits merged in the attention kernel itself, by the split that finishes last (a
   # semaphore a head): no merge kernel at all (deviceless: 492 kernels an Euler step against

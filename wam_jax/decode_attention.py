@@ -10,8 +10,10 @@ a single decode query would leave idle; parallelism is batch x heads (24 self, 8
 when `k_splits` > 1, splits of the first key set (later sets go to the last split, or with
 `own_split` to a program each) merged in XLA (H100, session 8: 6 splits of the
 self-attention's 384 cached keys took it from 25 to 10 us a call, with the rotation then done
-by strided loads), by a second kernel (`merge`: one launch instead of XLA's two, 60 fewer
-kernels per action step at 30 layers, yet `plan` 2.3 ms slower on an H200, session 28), or
+by strided loads; since session 43 the merge is unrolled over the splits, one loop fusion
+instead of two: `plan` 0.45 ms faster on an H100), by a second kernel (`merge`: one launch
+instead of XLA's two, 60 fewer kernels per action step at 30 layers, yet `plan` 2.3 ms
+slower on an H200, session 28), or
 here, by the split that finishes last (`last_merge`: no merge launch at all; each program
 counts its arrival on a per-(batch, head) semaphore after writing its partial, and the one
 that arrives last merges them all and writes the output; deviceless 492 kernels an Euler

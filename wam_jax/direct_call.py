@@ -14,7 +14,7 @@ Private jax API (`MeshExecutable._kept_var_idx` and `unsafe_call`,
 `xla_executable.execute_sharded`, a key array's `_base_array`): where any of it is
 missing, the program spans several devices or has effects, or the first direct result
 differs from jax's, calls go through jax's compiled path (`DirectCall.why_not` says why).
-Inputs that are not jax arrays (numpy) go through jit as ever.
+Inputs that are not jax arrays (numpy) are put on the weights' device first.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable, Sequence
 
-import numpy as np
 import jax
+import numpy as np
 
 
 def _signature(x) -> tuple | None:
@@ -58,11 +58,20 @@ class DirectCall:
     self.why_not: str | None = None  # why the last new runner does not call directly
     self.direct_calls = 0
 
+  @property
+  def num_programs(self) -> int:
+    """Programs compiled so far: one a signature (what jit's cache size would say)."""
+    return len(self._compiled)
+
   def __call__(self, weights: Sequence[jax.Array], *args):
     flat, tree = jax.tree.flatten(args)
     sig = tuple(map(_signature, flat))
-    if None in sig:  # host inputs: jax transfers them
-      return self._jitted(weights, *args)
+    if None in sig:  # host inputs (numpy): onto the weights' device, as jit would put them
+      devices = weights[0].devices() if weights and isinstance(weights[0], jax.Array) else ()
+      if len(devices) != 1:
+        return self._jitted(weights, *args)
+      flat = [x if s else jax.device_put(x, next(iter(devices))) for x, s in zip(flat, sig)]
+      args, sig = jax.tree.unflatten(tree, flat), tuple(map(_signature, flat))
     if self._weights is None or self._weights[0] is not weights:
       self._weights = (weights, tuple(map(_signature, weights)))
       self._runners = {}  # they hold the old arrays

@@ -191,6 +191,11 @@ class Planner:
                                       s["prefix_len"], num_steps=num_steps, unpack=unpack),
         static_argnums=3)
 
+  @property
+  def plan_programs(self) -> int:
+    """`plan` programs compiled so far (one an input signature; `stage_inputs` not counted)."""
+    return self._plan._cache_size() if self.direct is None else self.direct.num_programs
+
   def instruction(self, t5_BSD: jax.Array) -> dict[str, jax.Array]:
     return self._instruction(self.leaves, t5_BSD)
 
