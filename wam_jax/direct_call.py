@@ -53,7 +53,8 @@ class DirectCall:
     self._jitted = jitted
     self._compiled: dict = {}  # (weights' and call's signatures) -> jax.stages.Compiled
     self._runners: dict = {}  # the same keys -> direct runner or Compiled, for these weights
-    self._weights: tuple[list, tuple] | None = None  # the weights list and its signature
+    self._weights: tuple[list, int] | None = None  # the weights list, its signature's number
+    self._weight_sigs: dict[tuple, int] = {}  # hashed once a list, not once a call
     self._lock = threading.Lock()
     self.why_not: str | None = None  # why the last new runner does not call directly
     self.direct_calls = 0
@@ -73,7 +74,8 @@ class DirectCall:
       flat = [x if s else jax.device_put(x, next(iter(devices))) for x, s in zip(flat, sig)]
       args, sig = jax.tree.unflatten(tree, flat), tuple(map(_signature, flat))
     if self._weights is None or self._weights[0] is not weights:
-      self._weights = (weights, tuple(map(_signature, weights)))
+      wsig = tuple(map(_signature, weights))
+      self._weights = (weights, self._weight_sigs.setdefault(wsig, len(self._weight_sigs)))
       self._runners = {}  # they hold the old arrays
     key = (self._weights[1], tree, sig)
     run = self._runners.get(key)
