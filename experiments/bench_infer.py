@@ -70,10 +70,11 @@ def pct(xs, q):
   return round(1e3 * float(np.percentile(xs, q)), 2)
 
 
-VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage", "direct",
-                "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits", "max_block",
-                "merge", "fmerge", "lmerge", "own", "fused", "gelu", "norm", "gemm", "gblocks", "rsplits",
-                "tail", "middle", "head", "ktiling", "kprograms", "ffn", "pf", "xla_*")
+VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
+                "direct", "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits",
+                "max_block", "merge", "fmerge", "lmerge", "own", "fused", "gelu", "norm", "gemm",
+                "gblocks", "rsplits", "tail", "middle", "head", "ktiling", "kprograms", "ffn",
+                "pf", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:

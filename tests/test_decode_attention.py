@@ -75,7 +75,8 @@ def test_fused_merge_equals_the_merge_by_reductions(splits):
   largest split; an empty split (s = 0, m = the masked logit) adds nothing."""
   b, h, l, d = 1, 3, 32, 16
   keys = jax.random.normal(jax.random.key(1), (b, h, splits, 8), jnp.float32)
-  logits = keys + 80.0 * jnp.arange(splits)[:, None] * jnp.array([1.0, -1.0])[jnp.arange(splits) % 2][:, None]
+  sign = jnp.where(jnp.arange(splits) % 2, -1.0, 1.0)  # maxima 0, -80, 160, -240, ...
+  logits = keys + (80.0 * jnp.arange(splits) * sign)[:, None]
   vals = jax.random.normal(jax.random.key(2), (b, h, splits, 8, d), jnp.float32)
   m = logits.max(-1)
   p = jnp.exp(logits - m[..., None])
@@ -223,8 +224,8 @@ def test_pallas_action_loop_carries_no_kv_slots():
 def test_merges_lower_for_an_h100_to_their_kernel_counts_without_a_device():
   """Deviceless (H100 target): the cross-attention shape with 11 key splits is four kernels
   with XLA's merge by reductions, two with it unrolled (the fused merge, the default: the
-  attention and one loop fusion) and one with `last_merge` (its semaphores a literal of the program, no broadcast or iota
-  kernel to make them)."""
+  attention and one loop fusion) and one with `last_merge` (its semaphores a literal of the
+  program, no broadcast or iota kernel to make them)."""
   pytest.importorskip("jax_plugins.xla_cuda12", reason="deviceless lowering needs jax-cuda12-plugin")
   script = textwrap.dedent("""
       import jax, jax.numpy as jnp
