@@ -27,7 +27,7 @@ import tyro
 from flax import nnx
 
 from experiments import benchlog
-from wam_jax import configs, inference, serving
+from wam_jax import configs, direct_call, inference, serving
 from wam_jax.batch import example_batch, observation
 from wam_jax.model import WorldActionModel
 
@@ -48,18 +48,17 @@ def median_ms(fn, calls: int) -> float:
   return round(1e3 * float(np.median(times)), 3)
 
 
-def direct_ms(compiled, args: list, calls: int) -> dict:
-  """The no-op's runtime executable called on its flat device arrays, past jax's per-argument
-  checks (`noop_all_buffers_direct_ms`): against `noop_all_buffers_aot_ms` it splits the host
-  cost a buffer between jax and the runtime (H100, session 42: ~2.1 us a buffer in all), so
-  it says what a direct `plan` call could save. Private jax API, a measurement only: where it
-  fails (another jax version) the row says why instead."""
-  try:
-    run = compiled._executable.xla_executable.execute_sharded
-    call = lambda: run(args).disassemble_into_single_device_arrays()
-    return {"noop_all_buffers_direct_ms": median_ms(call, calls)}
-  except Exception as e:  # a private path that fails must not lose the no-op row
-    return {"noop_all_buffers_direct_error": f"{type(e).__name__}: {str(e)[:200]}"}
+def direct_ms(jitted, args: list, calls: int) -> dict:
+  """The no-op called as `Planner.plan` calls its program (`direct_call`: the runtime
+  executable alone, past jax's per-argument checks; `noop_all_buffers_direct_ms`): against
+  `noop_all_buffers_aot_ms` it splits the host cost a buffer between jax and the runtime
+  (H100, session 43: 0.78 against 1.43 ms for 1,299 buffers). Where this jax has no direct
+  path, the row says why instead."""
+  call = direct_call.DirectCall(jitted)
+  ms = median_ms(lambda: call(args), calls)
+  if call.why_not is not None:
+    return {"noop_all_buffers_direct_error": call.why_not}
+  return {"noop_all_buffers_direct_ms": ms}
 
 
 def main(a: Args) -> list[dict]:
@@ -82,7 +81,7 @@ def main(a: Args) -> list[dict]:
       "noop_all_buffers_ms": median_ms(lambda: kept(plain.leaves), a.calls),
       "noop_100_buffers_ms": median_ms(lambda: kept(plain.leaves[:100]), a.calls),
       "noop_all_buffers_aot_ms": median_ms(lambda: kept_c(plain.leaves), a.calls),
-      **direct_ms(kept_c, plain.leaves, a.calls)}, a.out)
+      **direct_ms(kept, plain.leaves, a.calls)}, a.out)
   ins = plain.instruction(obs["t5_embedding"])
   key = jax.random.key(0)
   row = {"bench": "dispatch_plan", "layers": a.layers, "weight_buffers": len(plain.leaves),

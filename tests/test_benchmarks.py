@@ -82,7 +82,8 @@ def test_variant_parsing():
   assert bench_infer.parse_variant("unroll=30 flow_unroll=1 xla_gpu_graph_min_graph_size=1") == (
       {"inference_unroll": 30, "flow_unroll": True},
       {"serve": False, "fuse": True, "unstack": True, "instruction": False, "stage": False,
-       "direct": False, "pack": "vectors", "keep": (), "batch": 1}, {"xla_gpu_graph_min_graph_size": "1"})
+       "direct": False, "pack": "vectors", "keep": (), "batch": 1},
+      {"xla_gpu_graph_min_graph_size": "1"})
   assert bench_infer.parse_variant("serve=1 fuse=0 instruction=1 loop_impl=xla")[:2] == (
       {"action_attention_impl": "xla"},
       {"serve": True, "fuse": False, "unstack": True, "instruction": True, "stage": False,
