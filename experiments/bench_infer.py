@@ -61,8 +61,8 @@ class Args:
   trace: str | None = None  # profile every variant into this folder
   keep_traces: str | None = None  # copy each variant's `plan` trace here (with --trace)
   # Compile and time `Planner.plan` alone: one compile a variant instead of four (~half the
-  # device time), for a short device call; the prefill/loop split, its checks and the
-  # trace are skipped.
+  # device time), for a short device call; the prefill/loop split and its checks are
+  # skipped, and `--trace` profiles the timed path alone (`Planner.plan` with `direct=1`).
   plan_only: bool = False
 
 
@@ -253,6 +253,8 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
     res = time_plan_only(a, run, plan_c, obs_pair, row, direct)
     if direct is not None:
       res.update(direct_why_not=planner.direct.why_not, direct_calls=planner.direct.direct_calls)
+    if trace_dir:
+      res.update(trace_calls(a, trace_dir, "plan", lambda: (direct or run)(obs, key(1)), plan_c))
     return res
   pre_c, c_pre = aot(planner._prefill, w, obs, ins)
   cache = pre_c(w, obs, ins)
@@ -295,24 +297,31 @@ def time_variant(a: Args, cfg, params, obs_pair, variant: str, trace_dir: str | 
          "hlo_prefill": trace_summary.hlo_stats(pre_c), "hlo_loop": trace_summary.hlo_stats(samp_c),
          "actions": actions}
   if trace_dir:
-    os.makedirs(trace_dir, exist_ok=True)
     for name, fn, compiled in (("prefill", lambda: pre_c(w, obs, ins), pre_c),
                                ("loop", lambda: samp_c(w, cache, key(1), None, n0), samp_c),
                                ("plan", lambda: plan_c(w, obs, ins, key(1), None, n0), plan_c)):
-      d = tempfile.mkdtemp(dir=trace_dir, prefix=name + "-")
-      with jax.profiler.trace(d, create_perfetto_trace=True):
-        for _ in range(3):
-          jax.block_until_ready(fn())
-      path = trace_summary.find_trace(d)
-      res[f"trace_{name}"] = trace_summary.summarize(path, calls=3, top=14,
-                                                     hlo_text=compiled.as_text())
-      if a.keep_traces and name == "plan":  # the raw trace, for a timeline viewer (Perfetto)
-        os.makedirs(a.keep_traces, exist_ok=True)
-        n = sum(f.startswith("plan-") for f in os.listdir(a.keep_traces))
-        kept = os.path.join(a.keep_traces, f"plan-{n}.json.gz")
-        shutil.copy(path, kept)
-        res["trace_plan_file"] = kept
+      res.update(trace_calls(a, trace_dir, name, fn, compiled))
   return res
+
+
+def trace_calls(a: Args, trace_dir: str, name: str, fn, compiled) -> dict:
+  """{"trace_<name>": `trace_summary.summarize` of 3 profiled calls of `fn`}; a `plan` trace
+  is also kept raw under `--keep_traces` (for a timeline viewer: Perfetto), its path as
+  "trace_plan_file"."""
+  os.makedirs(trace_dir, exist_ok=True)
+  d = tempfile.mkdtemp(dir=trace_dir, prefix=name + "-")
+  with jax.profiler.trace(d, create_perfetto_trace=True):
+    for _ in range(3):
+      jax.block_until_ready(fn())
+  path = trace_summary.find_trace(d)
+  out = {f"trace_{name}": trace_summary.summarize(path, calls=3, top=14,
+                                                  hlo_text=compiled.as_text())}
+  if a.keep_traces and name == "plan":
+    os.makedirs(a.keep_traces, exist_ok=True)
+    n = sum(f.startswith("plan-") for f in os.listdir(a.keep_traces))
+    out["trace_plan_file"] = os.path.join(a.keep_traces, f"plan-{n}.json.gz")
+    shutil.copy(path, out["trace_plan_file"])
+  return out
 
 
 def full_context(obs: dict) -> dict:

@@ -117,7 +117,9 @@ def launches(host: list[dict], kernels: list[dict], calls: int) -> dict:
   """Host time from a call to its program's first kernel, for the `calls` longest program
   executions (the traced program's; eager helpers are short), median ms: `parse_to_execute`
   (jax's argument parsing done to the runtime's Execute: untraced per-argument work),
-  `prepare` (the runtime's input handling) and `execute_to_kernel` (thunks, graph launch)."""
+  `prepare` (the runtime's input handling) and `execute_to_kernel` (thunks, graph launch).
+  A call that skips jax's argument parsing (`direct_call`: no ParseArguments before its
+  Execute) counts from its Execute: `parse_to_execute` is None where no call parsed."""
   runs = sorted((e for e in host if "LoadedExecutable::Execute" in e["name"]
                  and "Helper" not in e["name"] and "Prepare" not in e["name"]),
                 key=lambda e: e["ts"])
@@ -136,13 +138,16 @@ def launches(host: list[dict], kernels: list[dict], calls: int) -> dict:
     parse = [p for p in parses if p["ts"] + p.get("dur", 0) <= t0 and p.get("tid") == e.get("tid")]
     prep = next((p.get("dur", 0.0) for p in prepares if t0 <= p["ts"] <= t1), 0.0)
     i = bisect.bisect_left(starts, t0)  # the first kernel at or after Execute
-    if not parse or i == len(starts):
+    if i == len(starts):
       continue
-    p_end = max(p["ts"] + p.get("dur", 0.0) for p in parse)
-    rows.append((t0 - p_end, prep, starts[i] - t0, starts[i] - p_end))
+    p_end = max(p["ts"] + p.get("dur", 0.0) for p in parse) if parse else None
+    rows.append((None if p_end is None else t0 - p_end, prep, starts[i] - t0,
+                 starts[i] - (t0 if p_end is None else p_end)))
   if not rows:
     return {}
-  med = lambda i: round(float(np.median([r[i] for r in rows])) / 1e3, 3)
+  def med(i):
+    xs = [r[i] for r in rows if r[i] is not None]
+    return round(float(np.median(xs)) / 1e3, 3) if xs else None
   return {"calls": len(rows), "parse_to_execute_ms": med(0), "prepare_ms": med(1),
           "execute_to_kernel_ms": med(2), "parsed_to_kernel_ms": med(3)}
 

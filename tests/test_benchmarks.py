@@ -54,7 +54,7 @@ def test_bench_scripts_run_on_tiny(tmp_path):
                                                       "serve=1 instruction=1 pack=stack",
                                                       "serve=1 instruction=1 pack=none",
                                                       "serve=1 instruction=1 direct=1"),
-                                            plan_only=True))
+                                            plan_only=True, trace=str(tmp_path / "plans")))
   for p, full in zip(plans, (rows[2], rows[0])):
     assert p["plan_only"] and p["plan_ms_p50"] > 0 and "loop_ms_p50" not in p
     assert p["floor_total_ms"] == full["floor_total_ms"]
@@ -72,6 +72,7 @@ def test_bench_scripts_run_on_tiny(tmp_path):
   assert plans[6]["direct_max_abs_diff"] == 0.0 and plans[6]["plan_direct_ms_p50"] > 0
   assert plans[6]["direct_why_not"] is None and plans[6]["direct_calls"] > 0
   assert plans[6]["actions_rel_err_vs_first"] < 1e-6
+  assert plans[6]["trace_plan"] == {"device_events": 0}  # the traced path ran (CPU: no device)
   # Three episodes in one call (a batching server's): its floor is the batch's, and its
   # chunks are not compared with batch 1's (other noise).
   assert plans[3]["batch"] == 3 and plans[3]["plan_ms_p50"] > 0
@@ -274,6 +275,11 @@ def test_launch_times_split_a_call_before_its_first_kernel():
   assert trace_summary.launches(host, kernels, calls=2) == {
       "calls": 2, "parse_to_execute_ms": 2.5, "prepare_ms": 0.9, "execute_to_kernel_ms": 1.5,
       "parsed_to_kernel_ms": 4.0}
+  # Called past jax's argument parsing (`direct_call`): counted from the runtime's Execute.
+  direct = [e for e in host if e["name"] != "ParseArguments"]
+  assert trace_summary.launches(direct, kernels, calls=2) == {
+      "calls": 2, "parse_to_execute_ms": None, "prepare_ms": 0.9, "execute_to_kernel_ms": 1.5,
+      "parsed_to_kernel_ms": 1.5}
 
 
 def test_dispatch_bench_shows_the_state_flatten_cost():
