@@ -72,9 +72,9 @@ def pct(xs, q):
 
 VARIANT_KEYS = ("unroll", "flow_unroll", "serve", "fuse", "unstack", "instruction", "stage",
                 "direct", "pack", "keep", "batch", "loop_impl", "impl", "kernel", "splits",
-                "qsplits", "max_block", "merge", "fmerge", "lmerge", "own", "fused", "gelu",
-                "norm", "gemm", "gblocks", "rsplits", "tail", "middle", "head", "ktiling",
-                "kprograms", "ffn", "pf", "xla_*")
+                "max_block", "merge", "fmerge", "lmerge", "own", "fused", "gelu", "norm", "gemm",
+                "gblocks", "rsplits", "tail", "middle", "head", "ktiling", "kprograms", "ffn",
+                "pf", "xla_*")
 
 
 def parse_variant(text: str) -> tuple[dict, dict, dict]:
@@ -107,8 +107,6 @@ def parse_variant(text: str) -> tuple[dict, dict, dict]:
       overrides["attention_kernel"] = value
     elif key == "splits":  # the Pallas loop kernel's key splits: "self,cross"
       overrides["decode_splits"] = tuple(int(v) for v in value.split(","))
-    elif key == "qsplits":  # the Pallas loop kernel's query chunks: "self,cross"
-      overrides["decode_q_splits"] = tuple(int(v) for v in value.split(","))
     elif key == "max_block":
       overrides["decode_max_block"] = int(value)
     elif key == "merge":  # 1: the Pallas loop merges its key splits in a kernel of its own

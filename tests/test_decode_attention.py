@@ -27,20 +27,18 @@ def _qkv(b=2, l=32, h=3, s=96, d=128, dtype=jnp.float32, seed=0):
           jax.random.normal(kv, (b, s, h, d), dtype))
 
 
-@pytest.mark.parametrize("k_splits,q_splits", [(1, 1), (3, 1), (1, 2), (3, 2)])
+@pytest.mark.parametrize("k_splits", [1, 3])
 @pytest.mark.parametrize("lengths", [None, (50, 96)])
-def test_kernel_equals_xla_attention(k_splits, q_splits, lengths):
+def test_kernel_equals_xla_attention(k_splits, lengths):
   q, k, v = _qkv()
   n = None if lengths is None else jnp.array(lengths)
   ref = jax.nn.dot_product_attention(q, k, v, key_value_seq_lengths=n)
-  out = decode_attention.attend(q, k, v, n, k_splits=k_splits, q_splits=q_splits,
-                                interpret=True)
+  out = decode_attention.attend(q, k, v, n, k_splits=k_splits, interpret=True)
   np.testing.assert_allclose(out, ref, rtol=2e-5, atol=2e-5)
   if n is not None:  # the lengths matter: keys past them are not read
     v2 = v.at[0, 50:].set(1e3)
     np.testing.assert_allclose(decode_attention.attend(q, k, v2, n, k_splits=k_splits,
-                                                       q_splits=q_splits, interpret=True),
-                               out, atol=1e-6)
+                                                       interpret=True), out, atol=1e-6)
 
 
 @pytest.mark.parametrize("how", ["merge_kernel", "last_merge"])
@@ -146,32 +144,6 @@ def test_rotary_in_kernel_equals_rotating_first(k_splits, own_split, merge):
                                 rope.apply(x[None, :, None], cos, sin)[0, :, 0])
 
 
-@pytest.mark.parametrize("k_splits", [1, 3])
-def test_query_chunks_equal_one_program_a_head(k_splits):
-  """The queries in two chunks, a program each: every chunk rotates its own rows of q with
-  its rows of the tables and attends to all the own keys (rotated with all rows), and its
-  partials land in its rows; equal to the unchunked kernel and to attention over the
-  rotated concatenation. The last-split merge counts one chunk a head: refused."""
-  q, kp, vp = _qkv(s=96)
-  _, ko, vo = _qkv(s=32, seed=1)
-  cos, sin = rope.tables(np.random.default_rng(0).uniform(0, 9, (32, 3)), 128, 10000.0)
-  ref = jax.nn.dot_product_attention(
-      rope.apply(q, cos, sin), jnp.concatenate([kp, rope.apply(ko, cos, sin)], 1),
-      jnp.concatenate([vp, vo], 1))
-  run = lambda **kw: decode_attention.attend(q, kp, vp, extra_kv=(ko, vo), rope=(cos, sin),
-                                             k_splits=k_splits, interpret=True, **kw)
-  one, two = run(), run(q_splits=2)
-  np.testing.assert_allclose(two, ref, rtol=2e-5, atol=2e-5)
-  np.testing.assert_allclose(two, one, rtol=1e-6, atol=1e-6)
-  parts = [run(q_splits=qs, partials=True) for qs in (1, 2)]
-  for a, b in zip(jax.tree.leaves(parts[0]), jax.tree.leaves(parts[1])):
-    np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-6)
-  assert "in 4 chunks" in decode_attention.supports(q, kp, q_splits=4)  # chunks of 8 rows
-  if k_splits > 1:
-    with pytest.raises(ValueError, match="last_merge"):
-      run(q_splits=2, last_merge=True)
-
-
 def test_bf16_kernel_stays_within_bf16_tolerance():
   q, k, v = _qkv(b=1, l=32, h=4, s=416, dtype=jnp.bfloat16)
   f32 = lambda x: x.astype(jnp.float32)
@@ -205,25 +177,23 @@ def test_action_loop_with_pallas_attention_equals_xla():
   randomize_heads(model)
   obs = observation(example_batch(base, 2, seed=1))
   actions = {}
-  for impl, splits, merge, own, chunks in (("xla", (1, 1), "xla", False, (1, 1)),
-                                           ("pallas", (1, 1), "xla", False, (1, 1)),
-                                           ("pallas", (2, 1), "xla", False, (1, 1)),
-                                           ("pallas", (2, 2), "kernel", False, (1, 1)),
-                                           ("pallas", (2, 2), "kernel", True, (1, 1)),
-                                           ("pallas", (2, 2), "last", True, (1, 1)),
-                                           ("pallas", (1, 2), "xla", False, (2, 2))):
+  for impl, splits, merge, own in (("xla", (1, 1), "xla", False),
+                                   ("pallas", (1, 1), "xla", False),
+                                   ("pallas", (2, 1), "xla", False),
+                                   ("pallas", (2, 2), "kernel", False),
+                                   ("pallas", (2, 2), "kernel", True),
+                                   ("pallas", (2, 2), "last", True)):
     model.config = dataclasses.replace(base, action_attention_impl=impl, decode_splits=splits,
                                        decode_merge_kernel=merge == "kernel",
-                                       decode_last_merge=merge == "last", decode_own_split=own,
-                                       decode_q_splits=chunks)
+                                       decode_last_merge=merge == "last", decode_own_split=own)
     attention._FALLBACKS.clear()
     planner = inference.Planner(model, 4)
-    actions[impl, splits, merge, own, chunks] = planner.plan(obs, jax.random.key(2))
+    actions[impl, splits, merge, own] = planner.plan(obs, jax.random.key(2))
     assert not attention._FALLBACKS, attention._FALLBACKS  # every loop call took the kernel
-  xla = actions.pop(("xla", (1, 1), "xla", False, (1, 1)))
+  xla = actions.pop(("xla", (1, 1), "xla", False))
   assert float(jnp.abs(xla).max()) > 0.5
   for out in actions.values():  # unsplit, split (merged by XLA, by the merge kernel, by the
-    # last split; own keys in a program of their own), queries in two chunks
+    # last split; own keys in a program of their own)
     np.testing.assert_allclose(out, xla, rtol=1e-4, atol=1e-4)
 
 

@@ -99,19 +99,17 @@ def _attend_inputs(b=1, l=16, h=2, d=32, s=64, seed=0):
   return y, cache, norms
 
 
-@pytest.mark.parametrize("splits,q_splits", [(1, 1), (2, 1), (2, 2)])
-def test_attention_norms_q_and_own_keys_on_chip(splits, q_splits):
+@pytest.mark.parametrize("splits", [1, 2])
+def test_attention_norms_q_and_own_keys_on_chip(splits):
   """The decode kernel given raw q and own keys with their `RowNorm`s equals it given them
-  normed (the padding of the sums is NaN here: masked, not summed); with the queries in
-  chunks each reads its own rows' sums (two batch rows: row block b * chunks + chunk)."""
-  y, (k_cache, v_cache), (q_norm, k_norm) = _attend_inputs(**(
-      {} if q_splits == 1 else dict(b=2, l=32)))
+  normed (the padding of the sums is NaN here: masked, not summed)."""
+  y, (k_cache, v_cache), (q_norm, k_norm) = _attend_inputs()
   q, k = q_norm.apply(y[:, :, 0]), k_norm.apply(y[:, :, 1])
   want = decode_attention.attend(q, k_cache, v_cache, extra_kv=(k, y[:, :, 2]),
                                  k_splits=splits, max_block=16, interpret=True)
   got = decode_attention.attend((y, 0), k_cache, v_cache, extra_kv=((y, 1), (y, 2)),
                                 k_splits=splits, max_block=16, q_norm=q_norm, k_norm=k_norm,
-                                q_splits=q_splits, interpret=True)
+                                interpret=True)
   assert np.isfinite(np.asarray(got)).all()
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
   unnormed = decode_attention.attend((y, 0), k_cache, v_cache, extra_kv=((y, 1), (y, 2)),

@@ -112,8 +112,8 @@ def _pallas(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B=None, extra_kv=None, mask=None,
   options = dict(options or {}, q_norm=norms[0], k_norm=norms[1])
   extra_k = () if extra_kv is None else (extra_kv[0],)
   why = "a dense mask" if mask is not None else decode_attention.supports(
-      q_BLHK, k_BSHK, *extra_k, k_splits=options.get("k_splits", 1),
-      q_splits=options.get("q_splits", 1), rope=rope is not None, own_norm=norms[1] is not None)
+      q_BLHK, k_BSHK, *extra_k, k_splits=options.get("k_splits", 1), rope=rope is not None,
+      own_norm=norms[1] is not None)
   if why:
     _fallback(decode_attention.unplane(q_BLHK), decode_attention.unplane(k_BSHK), mask,
               f"Pallas: {why}")

@@ -97,9 +97,6 @@ class ModelConfig:
   # within the run-to-run spread; H100, session 42, one process: +0.5 ms, and +0.4 with 3
   # splits of the prefix instead of 6).
   decode_own_split: bool = False
-  # The queries in chunks, a program each (self, cross): more programs without splitting the
-  # keys, so (q 2, keys 1) leaves no split to merge (24 x 2 programs over 416 keys each).
-  decode_q_splits: tuple[int, int] = (1, 1)
   # The action loop's residual adds and the norms after them as one Pallas kernel each
   # (`wam_jax.residual_norm`), the projections before them as split-K GEMMs with these
   # splits (o-projection, cross-attention output, FFN out): 2 kernels per layer and step
@@ -231,9 +228,6 @@ class ModelConfig:
                        "of merging the key splits; pick one")
     if len(self.decode_splits) != 2 or min(self.decode_splits) < 1:
       raise ValueError(f"{self.name}: decode_splits={self.decode_splits} (self, cross), each >= 1")
-    if len(self.decode_q_splits) != 2 or min(self.decode_q_splits) < 1:
-      raise ValueError(f"{self.name}: decode_q_splits={self.decode_q_splits} (self, cross), "
-                       "each >= 1")
     for field in ("align_source_block", "align_target_block", "student_block"):
       if not 1 <= getattr(self, field) <= self.num_layers:
         raise ValueError(f"{self.name}: {field}={getattr(self, field)} outside 1..{self.num_layers}")
@@ -275,8 +269,7 @@ class ModelConfig:
     attention."""
     return {"k_splits": self.decode_splits[which], "max_block": self.decode_max_block,
             "merge_kernel": self.decode_merge_kernel, "last_merge": self.decode_last_merge,
-            "merge_fused": self.decode_merge_fused, "own_split": self.decode_own_split,
-            "q_splits": self.decode_q_splits[which]}
+            "merge_fused": self.decode_merge_fused, "own_split": self.decode_own_split}
 
   @property
   def action_kv_slots(self) -> bool:

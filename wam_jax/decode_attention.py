@@ -66,12 +66,11 @@ class RowNorm:
     scale = self.scale[self.plane].reshape(h, d).astype(jnp.float32)
     return (x * scale).astype(x_BLHK.dtype)
 
-  def inputs(self, rows: int, d: int, row_block=lambda bi, j: bi):
-    """(BlockSpecs, args) of a (batch, head, split) program: the [P, rows] sums of its
-    tokens (block `row_block(bi, j)` of the batch's rows: its batch row, or its query
-    chunk of it), the [K] scale of its head."""
+  def inputs(self, l: int, d: int):
+    """(BlockSpecs, args) of a (batch, head, split) program: the [P, L] sums of its batch
+    row's tokens, the [K] scale of its head."""
     p = self.sums.shape[1]
-    return ([pl.BlockSpec((None, p, rows), lambda bi, hi, j: (self.plane, 0, row_block(bi, j))),
+    return ([pl.BlockSpec((None, p, l), lambda bi, hi, j: (self.plane, 0, bi)),
              pl.BlockSpec((None, d), lambda bi, hi, j: (self.plane, hi))],
             [self.sums, self.scale])
 
@@ -112,7 +111,7 @@ def _shape(x) -> tuple[int, ...]:
   return src.shape[:2] + src.shape[3:]
 
 
-def supports(q_BLHK, *k_BSHK, k_splits: int = 1, q_splits: int = 1, rope: bool = False,
+def supports(q_BLHK, *k_BSHK, k_splits: int = 1, rope: bool = False,
              own_norm: bool = False) -> str | None:
   """None if the kernel takes these queries and key sets (arrays or `plane`s), else why not
   (callers fall back to XLA)."""
@@ -120,8 +119,6 @@ def supports(q_BLHK, *k_BSHK, k_splits: int = 1, q_splits: int = 1, rope: bool =
   pow2 = lambda n: n >= 16 and n & (n - 1) == 0
   if not (pow2(l) and pow2(d)):
     return f"queries {l} and head dim {d} must be powers of two >= 16 (Triton tiles)"
-  if q_splits < 1 or l % q_splits or not pow2(l // q_splits):
-    return f"{l} queries in {q_splits} chunks: a chunk must be a power of two >= 16"
   if (rope or own_norm) and (len(k_BSHK) < 2 or _shape(k_BSHK[-1])[1] != l):
     what = "rotary" if rope else "normed own"
     return f"{what} keys must be a last key set of one key per query"
@@ -149,9 +146,8 @@ def _rotate(x_LK, cos_LJ, sin_LJ):
 
 
 def _kernel(*refs, num_sets, masked, rotary, q_norm, k_norm, scale, max_block, split_count,
-            own_split, last_merge, programs, interpret):
-  """One (batch, head, query chunk x key split) program: online softmax over its keys, set
-  by set (`programs` key splits a query chunk; grid axis 2 is chunk * programs + split).
+            own_split, last_merge, interpret):
+  """One (batch, head, key split) program: online softmax over its keys, set by set.
 
   The first set is split `split_count` ways; a later set is read by the last of those
   programs or, with `own_split`, by a program of its own after them (so no program streams
@@ -160,12 +156,11 @@ def _kernel(*refs, num_sets, masked, rotary, q_norm, k_norm, scale, max_block, s
   and are rotated here. `q_norm` / `k_norm` = (tiles, width, eps): q / the last set's keys
   arrive unnormed, with their `RowNorm` inputs, and are normed here (before any rotation).
   `last_merge`: the partials go to whole-array outputs and the last program of a (batch,
-  head) to arrive merges them (`_merge_last`). The rotary tables come twice: the query
-  chunk's rows and all rows (the own keys: every query attends to all of them)."""
+  head) to arrive merges them (`_merge_last`)."""
   q_ref, kv_refs = refs[0], refs[1:1 + 2 * num_sets]
   rest = list(refs[1 + 2 * num_sets:])
   len_ref = rest.pop(0) if masked else None
-  cos_q, sin_q, cos_ref, sin_ref = [rest.pop(0) for _ in range(4)] if rotary else [None] * 4
+  cos_ref, sin_ref = (rest.pop(0), rest.pop(0)) if rotary else (None, None)
   qs_ref, qw_ref = (rest.pop(0), rest.pop(0)) if q_norm else (None, None)
   ks_ref, kw_ref = (rest.pop(0), rest.pop(0)) if k_norm else (None, None)
   if last_merge:
@@ -178,10 +173,10 @@ def _kernel(*refs, num_sets, masked, rotary, q_norm, k_norm, scale, max_block, s
   if q_norm:
     q_LK = _norm_tile(q_LK, qs_ref[...], qw_ref[...], *q_norm)
   if rotary:
-    q_LK = _rotate(q_LK, cos_q[...], sin_q[...])
+    q_LK = _rotate(q_LK, cos_ref[...], sin_ref[...])
   carry = (jnp.zeros((l, d), jnp.float32), jnp.full((l,), _NEG, jnp.float32),
            jnp.zeros((l,), jnp.float32))
-  split = pl.program_id(2) % programs
+  split = pl.program_id(2)
   for s, (k_ref, v_ref) in enumerate(zip(kv_refs[::2], kv_refs[1::2])):
     n = k_ref.shape[0]
     block = key_block(n, max_block)
@@ -328,7 +323,7 @@ def merge(o_BHJLK, m_BHJL, s_BHJL, dtype, *, kernel: bool = False, fused: bool =
 def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_kv=None, *,
            rope=None, k_splits: int = 1, max_block: int = 64, num_warps: int = 4,
            num_stages: int = 2, merge_kernel: bool = False, last_merge: bool = False,
-           merge_fused: bool = True, own_split: bool = False, q_splits: int = 1,
+           merge_fused: bool = True, own_split: bool = False,
            q_norm: RowNorm | None = None, k_norm: RowNorm | None = None,
            partials: bool = False, interpret: bool = False) -> jax.Array | Partials:
   """softmax(q k^T / sqrt(K)) v over the first `kv_lengths_B` keys (all if None), and over
@@ -345,32 +340,28 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   `last_merge`: merge them in this kernel, by the split that finishes last.
   `own_split`: each later key set is a split of its own, not the last split's second task.
   `q_norm` / `k_norm`: q / the `extra_kv` keys come unnormed and are normed on chip.
-  `q_splits`: the queries in that many chunks, a program each (times the key splits): more
-  programs without splitting the keys, so with `k_splits` 1 no merge at all.
   `partials`: split keys' outputs unmerged (`Partials`; merged as ever with one program).
   """
   sets = [(k_BSHK, v_BSHK)] + ([] if extra_kv is None else [tuple(extra_kv)])
   if kv_lengths_B is not None and extra_kv is not None:
     raise ValueError("decode attention: key lengths apply to a single key set")
-  why = supports(q_BLHK, *(k for k, _ in sets), k_splits=k_splits, q_splits=q_splits,
-                 rope=rope is not None, own_norm=k_norm is not None)
+  why = supports(q_BLHK, *(k for k, _ in sets), k_splits=k_splits, rope=rope is not None,
+                 own_norm=k_norm is not None)
   if why:
     raise ValueError(f"decode attention: {why}")
   b, l, h, d = _shape(q_BLHK)
   own_split = own_split and len(sets) > 1
-  programs = k_splits + (len(sets) - 1 if own_split else 0)  # per (batch, head, query chunk)
-  lq = l // q_splits
-  chunk, split = lambda j: j // programs, lambda j: j % programs  # of grid axis 2
+  programs = k_splits + (len(sets) - 1 if own_split else 0)  # per (batch, head)
   q_src, q_g = plane(q_BLHK)
   lengths = None if kv_lengths_B is None else kv_lengths_B.astype(jnp.int32)
-  q_spec = pl.BlockSpec((None, lq, None, None, d), lambda bi, hi, j: (bi, chunk(j), q_g, hi, 0))
+  q_spec = pl.BlockSpec((None, l, None, None, d), lambda bi, hi, j: (bi, 0, q_g, hi, 0))
   in_specs, args = [q_spec], [q_src]
   for s, kv in enumerate(sets):
     for src, g in map(plane, kv):
       if s == 0:
         last = k_splits - 1  # a later set's own program reads no block of the first set
         n, index = src.shape[1] // k_splits, lambda bi, hi, j, g=g: (
-            bi, jnp.minimum(split(j), last), g, hi, 0)
+            bi, jnp.minimum(j, last), g, hi, 0)
       else:
         n, index = src.shape[1], lambda bi, hi, j, g=g: (bi, 0, g, hi, 0)
       in_specs.append(pl.BlockSpec((None, n, None, None, d), index))
@@ -378,25 +369,21 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
   if lengths is not None:
     in_specs.append(pl.BlockSpec((None,), lambda bi, hi, j: (bi,)))
     args.append(lengths)
-  if rope is not None:  # the query chunk's rows, then all rows (the own keys')
-    in_specs += [pl.BlockSpec((lq, d // 2), lambda bi, hi, j: (chunk(j), 0))] * 2
+  if rope is not None:
     in_specs += [pl.BlockSpec((l, d // 2), lambda bi, hi, j: (0, 0))] * 2
     # Host tables stay numpy: constants of the program, not a kernel per call.
-    args += [t.reshape(l, d // 2).astype(np.float32) for t in rope] * 2
+    args += [t.reshape(l, d // 2).astype(np.float32) for t in rope]
   norms = {}
   for name, norm in (("q_norm", q_norm), ("k_norm", k_norm)):
     norms[name] = None if norm is None else (norm.tiles, norm.scale.shape[-1], norm.eps)
     if norm is not None:
-      specs, inputs = (norm.inputs(lq, d, lambda bi, j: bi * q_splits + chunk(j))
-                       if name == "q_norm" else norm.inputs(l, d))
+      specs, inputs = norm.inputs(l, d)
       in_specs, args = in_specs + specs, args + inputs
   dtype = q_src.dtype
   last_merge = last_merge and programs > 1 and not partials
   if last_merge and merge_kernel:
     raise ValueError("decode attention: merge_kernel and last_merge are two ways of merging")
-  if last_merge and q_splits > 1:
-    raise ValueError("decode attention: last_merge counts one query chunk a head (q_splits 1)")
-  out_block = pl.BlockSpec((None, lq, None, d), lambda bi, hi, j: (bi, chunk(j), hi, 0))
+  out_block = pl.BlockSpec((None, l, None, d), lambda bi, hi, j: (bi, 0, hi, 0))
   if programs == 1:
     out_shape, out_specs = [jax.ShapeDtypeStruct((b, l, h, d), dtype)], [out_block]
   elif last_merge:
@@ -408,20 +395,17 @@ def attend(q_BLHK, k_BSHK, v_BSHK, kv_lengths_B: jax.Array | None = None, extra_
         jax.ShapeDtypeStruct((b, l, h, d), dtype)]
     out_specs = [whole] * 3 + [out_block]
   else:
-    stat_spec = pl.BlockSpec((None, None, None, lq),
-                             lambda bi, hi, j: (bi, hi, split(j), chunk(j)))
+    stat_spec = pl.BlockSpec((None, None, None, l), lambda bi, hi, j: (bi, hi, j, 0))
     out_shape = [jax.ShapeDtypeStruct((b, h, programs, l, d), jnp.float32)] + [
         jax.ShapeDtypeStruct((b, h, programs, l), jnp.float32)] * 2
-    out_specs = [pl.BlockSpec((None, None, None, lq, d),
-                              lambda bi, hi, j: (bi, hi, split(j), chunk(j), 0)),
+    out_specs = [pl.BlockSpec((None, None, None, l, d), lambda bi, hi, j: (bi, hi, j, 0, 0)),
                  stat_spec, stat_spec]
   kernel = functools.partial(_kernel, num_sets=len(sets), masked=lengths is not None,
                              rotary=rope is not None, **norms,
                              scale=d ** -0.5, max_block=max_block, split_count=k_splits,
-                             own_split=own_split, last_merge=last_merge, programs=programs,
-                             interpret=interpret)
+                             own_split=own_split, last_merge=last_merge, interpret=interpret)
   outs = pl.pallas_call(
-      kernel, grid=(b, h, programs * q_splits), in_specs=in_specs, out_specs=out_specs,
+      kernel, grid=(b, h, programs), in_specs=in_specs, out_specs=out_specs,
       out_shape=out_shape, interpret=interpret, name="decode_attention",
       compiler_params=plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages),
   )(*args)
