@@ -60,9 +60,12 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # `P own=1` +0.5, `splits=3,11 own=1` +0.4, `P xla_gpu_enable_cublaslt=true` +0.2. Session
 # 43 (H100): the split merge as one fusion (`P` now; `P fmerge=0` the old two) -0.45 ms,
 # `plan` calling its runtime executable directly (`P direct=1`: jit against `Planner.plan`,
-# interleaved) -0.87 ms; `splits=4,11` +1.1, `splits=6,8` +0.6. The
-# default variant is now `P` alone, traced (`trace_plan.launch` splits the host time before
-# the first kernel; a short call: BENCH_ARGS="--plan_only" DISPATCH=0). `bench_dispatch`
+# interleaved) -0.87 ms; `splits=4,11` +1.1, `splits=6,8` +0.6. Session 44 (H100): the
+# prefill's self-attention as one dense-mask call (`P kernel=dense`, `wam-5b-serve`'s now)
+# -0.35 ms of kernels, -0.46 of wall; query chunks in the decode kernel +0.4 to +0.9
+# (reverted). The default variant is now `P` alone, traced (`trace_plan.launch` splits the
+# host time before the first kernel; a short call: BENCH_ARGS="--plan_only" DISPATCH=0,
+# which with TRACE=1 traces `Planner.plan` itself under `direct=1`). `bench_dispatch`
 # (DISPATCH=1, on by default) times a no-op handed all 1,299 buffers against one handed 100
 # (its first row; H100, session 42: 2.79 against 0.32 ms, ~2.1 us a buffer), and since then
 # the compiled no-op called directly and through the runtime's executable alone (jax's share).

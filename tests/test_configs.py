@@ -52,8 +52,9 @@ def test_presets_are_frozen_and_validated():
 
 def test_serving_preset_only_changes_execution():
   base, serve = configs.get("wam-5b"), configs.get("wam-5b-serve")
-  assert (serve.action_attention_impl, serve.decode_splits) == ("pallas", (6, 11))
+  assert (serve.action_attention_impl, serve.decode_splits, serve.attention_kernel) == (
+      "pallas", (6, 11), "dense")
   same = lambda c: dataclasses.replace(c, name="x", action_attention_impl=None,
-                                       decode_splits=(1, 1))
+                                       decode_splits=(1, 1), attention_kernel="groups")
   assert same(serve) == same(base)                # parameters and layout identical
   assert count_params(serve) == count_params(base)

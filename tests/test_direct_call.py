@@ -28,6 +28,9 @@ def test_planner_plan_is_called_directly_and_equals_jit():
     want = slow.plan(obs[i % 2], jax.random.key(i), ins, prefix_len=i % 2)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
   assert fast.direct.why_not is None and fast.direct.direct_calls == 3  # the first checked
+  # An int prefix length is one cached device scalar a value; arrays pass as they are.
+  assert fast._length(1) is fast._length(np.int64(1)) and fast._length(0) is not fast._length(1)
+  assert int(fast._length(1)) == 1 and fast._length(jnp.array([0, 2])).dtype == jnp.int32
 
 
 def test_direct_call_follows_signatures_and_weights():

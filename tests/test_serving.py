@@ -186,6 +186,16 @@ def test_planner_plans_in_one_call_what_prefill_and_sample_give(tiny_model, tiny
   assert rel_err(two, out) < 1e-6
   # One program for all these calls, called directly after the first (`direct_call`).
   assert planner.direct.num_programs == 1 and planner.direct.why_not is None
+  # The prefill's directed self-attention as one call with the dense mask (`wam-5b-serve`'s
+  # kernel) instead of one a key set: the same chunk.
+  dense = nnx.clone(tiny_model)
+  dense.config = dataclasses.replace(tiny_model.config, attention_kernel="dense")
+  dense_planner = inference.Planner(dense, num_steps=6)
+  got = dense_planner.plan(obs, jax.random.key(5), ins, prefix, 3)
+  assert rel_err(got, out) < 1e-5
+  program = lambda p: p._plan.lower(p.leaves, obs, ins, jax.random.key(5), prefix,
+                                    jnp.int32(3)).as_text()
+  assert program(dense_planner).count("dot_general") < program(planner).count("dot_general")
 
 
 def test_staged_planner_keeps_its_input_buffers_and_plans_the_same(tiny_model, tiny_batch):

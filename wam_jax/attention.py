@@ -3,7 +3,10 @@
 The mask is defined once, between token groups. A layout is the ordered list of groups in a
 sequence; both kernels are derived from (query layout, key layout):
 
-* `dense`: one attention call with the token-level boolean mask.
+* `dense`: one attention call with the token-level boolean mask (none where it allows every
+  key). The serving prefill's choice: at batch 1 one masked cuDNN call over the 384 prefix
+  tokens beats two unmasked ones and their concatenation (H100, session 44: 0.35 ms less
+  kernel time a `plan`).
 * `groups`: one unmasked call per run of query groups that share a key set, over the
   concatenation of the allowed key runs (A/R/C over the first 288 keys, Delta over 384,
   F over all video keys, Act over 384 video keys plus its own). No mask means the fast
@@ -170,8 +173,9 @@ def directed_attention(q_BLHK: jax.Array, k_BSHK: jax.Array, v_BSHK: jax.Array,
   if q_BLHK.shape[1] != length(q_layout) or k_BSHK.shape[1] != length(k_layout):
     raise ValueError(f"q/k lengths {q_BLHK.shape[1]}/{k_BSHK.shape[1]} do not match layouts "
                      f"{q_layout} / {k_layout}")
-  if kernel == "dense":
-    mask = jnp.asarray(dense_mask(q_layout, k_layout))[None, None]
+  if kernel == "dense":  # a mask that allows every key (the action rows') is none at all
+    mask = dense_mask(q_layout, k_layout)
+    mask = None if mask.all() else jnp.asarray(mask)[None, None]
     return sdpa(q_BLHK, k_BSHK, v_BSHK, mask=mask, implementation=implementation)
   if kernel != "groups":
     raise ValueError(f"unknown attention kernel {kernel!r} (expected 'groups' or 'dense')")

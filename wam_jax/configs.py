@@ -345,7 +345,9 @@ def _wam_5b() -> ModelConfig:
 def _wam_5b_serve() -> ModelConfig:
   """wam-5b for latency, to run through `inference.Planner` (the serving layout: per-layer,
   fused bf16 weights, so no unrolling is needed): the Pallas decode kernel in the action
-  loop, its keys split 6 ways in self-attention and 11 in cross-attention.
+  loop, its keys split 6 ways in self-attention and 11 in cross-attention, and the prefill's
+  directed self-attention as one call with the dense mask (H100, session 44, traced: 27.80
+  against 28.15 ms of kernels a `plan`, 58 cuDNN calls instead of 87 and 116 fusions fewer).
 
       planner = inference.Planner(WorldActionModel(configs.get("wam-5b-serve"), rngs=...))
 
@@ -359,7 +361,7 @@ def _wam_5b_serve() -> ModelConfig:
   H100, 38-56 s on the H200). Off CUDA the kernel runs interpreted (a CPU test's speed):
   serve there with `action_attention_impl="xla"`. Same parameters as wam-5b."""
   return dataclasses.replace(_wam_5b(), name="wam-5b-serve", action_attention_impl="pallas",
-                             decode_splits=(6, 11))
+                             decode_splits=(6, 11), attention_kernel="dense")
 
 
 def _tiny() -> ModelConfig:

@@ -27,15 +27,20 @@ import numpy as np
 
 
 def _signature(x) -> tuple | None:
-  """What an executable was compiled for, of one leaf; None where it is no jax array."""
+  """What an executable was compiled for, of one leaf; None where it is no jax array. A key
+  array's placement is its raw data's (its own `sharding` is derived anew on every access:
+  ~10 us on the CPU, and a new object to hash)."""
   if not isinstance(x, jax.Array):
     return None
-  return x.shape, x.dtype, getattr(x, "weak_type", False), x.sharding
+  return x.shape, x.dtype, getattr(x, "weak_type", False), _buffer(x).sharding
 
 
 def _buffer(x: jax.Array) -> jax.Array:
-  """The array the runtime takes: a key array's raw data."""
-  return x._base_array if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+  """The array the runtime takes: a key array's raw data (itself in a jax without
+  `_base_array`, where the first direct call then fails and jax's path is kept)."""
+  if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+    return getattr(x, "_base_array", x)
+  return x
 
 
 def _same(a, b) -> bool:

@@ -184,6 +184,7 @@ class Planner:
                                                       num_steps=num_steps, unpack=unpack))
     self.direct = direct_call.DirectCall(self._plan) if direct else None
     self.stage_inputs, self._staged = stage_inputs, None
+    self._lengths: dict[int, jax.Array] = {}  # prefix_len as a device scalar, by value
     self._stage = jax.jit(_copy_into, donate_argnums=0)
     self._plan_staged = jit(
         lambda w, s, i, impl: plan_fn(graphdef, w, s["obs"], i,
@@ -203,7 +204,7 @@ class Planner:
     return self._prefill(self.leaves, dict(observation), _maybe_dict(instruction))
 
   def sample(self, cache, rng: jax.Array, prefix=None, prefix_len=0) -> jax.Array:
-    return self._sample(self.leaves, dict(cache), rng, prefix, jnp.asarray(prefix_len, jnp.int32))
+    return self._sample(self.leaves, dict(cache), rng, prefix, self._length(prefix_len))
 
   def plan(self, observation, rng: jax.Array, instruction=None, prefix=None,
            prefix_len=0) -> jax.Array:
@@ -214,7 +215,18 @@ class Planner:
                                _maybe_dict(instruction), str(jax.random.key_impl(rng)))
     plan = self._plan if self.direct is None else self.direct
     return plan(self.leaves, dict(observation), _maybe_dict(instruction), rng, prefix,
-                jnp.asarray(prefix_len, jnp.int32))
+                self._length(prefix_len))
+
+  def _length(self, prefix_len) -> jax.Array:
+    """`prefix_len` as the int32 array the programs take. A Python int comes from a cache
+    of device scalars: converting it anew is a transfer and a conversion program every
+    call (~40 us of host time on the CPU), for one of a few values (0 to the horizon)."""
+    if isinstance(prefix_len, (int, np.integer)):
+      n = int(prefix_len)
+      if n not in self._lengths:
+        self._lengths[n] = jnp.asarray(n, jnp.int32)
+      return self._lengths[n]
+    return jnp.asarray(prefix_len, jnp.int32)
 
   def stage(self, observation, rng: jax.Array, prefix=None, prefix_len=0) -> dict:
     """The call's inputs copied into the kept buffers (new ones when a shape or dtype
