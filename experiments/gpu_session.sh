@@ -63,19 +63,20 @@ print(xc.get_topology_for_devices(jax.devices()).target_config)" > "$OUT/target_
 # interleaved) -0.87 ms; `splits=4,11` +1.1, `splits=6,8` +0.6. Session 44 (H100): the
 # prefill's self-attention as one dense-mask call (`P kernel=dense`, `wam-5b-serve`'s now)
 # -0.35 ms of kernels, -0.46 of wall; query chunks in the decode kernel +0.4 to +0.9
-# (reverted). The default variant is now `P` alone, traced (`trace_plan.launch` splits the
-# host time before the first kernel; a short call: BENCH_ARGS="--plan_only" DISPATCH=0,
-# which with TRACE=1 traces `Planner.plan` itself under `direct=1`). `bench_dispatch`
-# (DISPATCH=1, on by default) times a no-op handed all 1,299 buffers against one handed 100
-# (its first row; H100, session 42: 2.79 against 0.32 ms, ~2.1 us a buffer), and since then
-# the compiled no-op called directly and through the runtime's executable alone (jax's share).
+# (reverted). The default variants are now `P kernel=dense direct=1` and `P direct=1`,
+# traced (`trace_plan.launch` splits the host time before the first kernel; a short call:
+# BENCH_ARGS="--plan_only" DISPATCH=0, which with TRACE=1 traces `Planner.plan` itself).
+# `bench_dispatch` (DISPATCH=1, on by default) times a no-op handed all 1,299 buffers
+# against one handed 100 (its first row; H100, session 42: 2.79 against 0.32 ms, ~2.1 us a
+# buffer), and since then the compiled no-op called directly and through the runtime's
+# executable alone (jax's share).
 # XLA's exhaustive Triton tiling search (`xla_gpu_exhaustive_tiling_search=true`) needs a
 # call of its own: after other variants its compile took as long as theirs (30 s) and it
 # timed +0.8 ms, most likely from the in-process autotuning results of the variants before;
 # alone (session 33, H200) its process did not finish within 330 s: no serving option.
-if (( $# == 0 )); then
+if (( $# == 0 )); then  # `P kernel=dense` is `wam-5b-serve` since session 44: one more check
   P="serve=1 instruction=1 loop_impl=pallas splits=6,11"
-  set -- "$P"
+  set -- "$P kernel=dense direct=1" "$P direct=1"
 fi
 # Command-buffer update modes this XLA accepts (names changed across versions): each keeps
 # graphs from being re-recorded when buffer addresses move, by VMM-remapping allocations
