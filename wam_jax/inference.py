@@ -232,7 +232,7 @@ class Planner:
     """The call's inputs copied into the kept buffers (new ones when a shape or dtype
     changed): {"obs", "key" (its raw data), "prefix", "prefix_len"}."""
     new = {"obs": dict(observation), "key": jax.random.key_data(rng), "prefix": prefix,
-           "prefix_len": jnp.asarray(prefix_len, jnp.int32)}
+           "prefix_len": self._length(prefix_len)}
     spec = lambda tree: jax.tree.map(lambda x: (np.shape(x), jnp.result_type(x)), tree)
     if self._staged is None or spec(self._staged) != spec(new):
       self._staged = jax.tree.map(jnp.array, new)  # copies: the caller's arrays stay theirs
